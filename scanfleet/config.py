@@ -1,0 +1,399 @@
+"""Configuration: one frozen dataclass per stage, the run config that holds them, and presets.
+
+Every field is documented where it is declared. A config is built from the defaults, then a
+preset (smoke, default, paper), then a config file, then `--set section.key=value` overrides;
+each step is validated (types, ranges, unknown keys with the nearest valid key suggested).
+The effective config is saved in every run's manifest.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import json
+import types
+import typing
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+from scanfleet.errors import ConfigError
+from scanfleet.geometry import Intrinsics
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """The simulated RGB-D camera."""
+
+    width: int = 160
+    """Image width in pixels."""
+    height: int = 96
+    """Image height in pixels."""
+    hfov_deg: float = 90.0
+    """Horizontal field of view in degrees."""
+    vfov_deg: float = 60.0
+    """Vertical field of view in degrees."""
+    min_range: float = 0.1
+    """Nearest valid depth in metres; closer returns read as 0 (invalid)."""
+    max_range: float = 5.0
+    """Farthest valid depth in metres; farther returns read as 0 (invalid)."""
+    depth_noise: bool = False
+    """Apply the Kinect-like depth noise model of the renderer."""
+
+    def intrinsics(self) -> Intrinsics:
+        """Pinhole intrinsics of this sensor."""
+        return Intrinsics.from_fov(self.width, self.height, self.hfov_deg, self.vfov_deg)
+
+    def validate(self) -> None:
+        _require(self.width >= 8 and self.height >= 8, "sensor.width and sensor.height must be at least 8 pixels")
+        _require(0 < self.hfov_deg < 170 and 0 < self.vfov_deg < 170, "sensor fields of view must be in (0, 170) degrees")
+        _require(0 < self.min_range < self.max_range, "sensor.min_range must be positive and below sensor.max_range")
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """The ground robot: holonomic in the plane, yaw free, camera at a fixed height."""
+
+    camera_height: float = 1.0
+    """Camera height above the floor in metres."""
+    footprint_radius: float = 0.2
+    """Radius of the robot's footprint in metres, for collision checks."""
+    v_max: float = 0.5
+    """Maximum speed in m/s."""
+    yaw_rate_deg: float = 60.0
+    """Maximum yaw rate in degrees per second."""
+    pitch_rate_deg: float = 30.0
+    """Maximum camera pitch rate in degrees per second."""
+    pitch_min_deg: float = -45.0
+    """Lowest camera pitch in degrees (negative looks down)."""
+    pitch_max_deg: float = 30.0
+    """Highest camera pitch in degrees."""
+
+    def validate(self) -> None:
+        _require(self.camera_height > 0, "robot.camera_height must be positive")
+        _require(self.footprint_radius > 0, "robot.footprint_radius must be positive")
+        _require(self.v_max > 0 and self.yaw_rate_deg > 0 and self.pitch_rate_deg > 0, "robot rate limits must be positive")
+        _require(-90 <= self.pitch_min_deg <= self.pitch_max_deg <= 90, "robot pitch limits must satisfy -90 <= pitch_min_deg <= pitch_max_deg <= 90")
+
+
+@dataclass(frozen=True)
+class CaptureConfig:
+    """Where frames come from and how they are grouped into iterations."""
+
+    source: str = "sweep"
+    """'sweep' (a scripted sweep the simulator makes from the scene's rooms) or 'trajectory' (a pose file)."""
+    trajectory: str = ""
+    """Path of a Parquet or CSV trajectory (robot, x, y, z, yaw, pitch or a pose per row); used when source='trajectory'."""
+    views_per_iteration: int = 10
+    """Views per robot grouped into one iteration of a scripted capture."""
+    view_budget: int = 600
+    """Maximum number of views over all robots in a run."""
+    sweep_spacing: float = 1.0
+    """Distance in metres between sweep stations along a room's waypoints."""
+    sweep_yaw_steps: int = 4
+    """Views per sweep station, spread evenly in yaw."""
+
+    def validate(self) -> None:
+        _require(self.source in ("sweep", "trajectory"), f"capture.source must be 'sweep' or 'trajectory', not {self.source!r}")
+        _require(self.source != "trajectory" or bool(self.trajectory), "capture.source='trajectory' needs capture.trajectory=FILE (or --trajectory FILE)")
+        _require(self.views_per_iteration >= 1, "capture.views_per_iteration must be at least 1")
+        _require(self.view_budget >= 1, "capture.view_budget must be at least 1")
+        _require(self.sweep_spacing > 0.05, "capture.sweep_spacing must be above 0.05 m")
+        _require(self.sweep_yaw_steps >= 1, "capture.sweep_yaw_steps must be at least 1")
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    """The ingest stage: frames from a source into the frames table."""
+
+    png_compression: int = 1
+    """zlib level of the PNG images stored in the frames table (0-9; 1 is fast and still compact)."""
+
+    def validate(self) -> None:
+        _require(0 <= self.png_compression <= 9, "ingest.png_compression must be in 0..9")
+
+
+@dataclass(frozen=True)
+class TsdfConfig:
+    """The TSDF map (ASH: Open3D's VoxelBlockGrid)."""
+
+    voxel_size: float = 0.03
+    """TSDF voxel edge in metres."""
+    trunc_voxels: float = 4.0
+    """Truncation distance in voxels."""
+    block_resolution: int = 8
+    """Voxels per block edge."""
+    block_count: int = 40000
+    """Preallocated hash capacity in blocks; the map grows past it, at a cost."""
+    depth_max: float = 5.0
+    """Depth beyond this (metres) is not integrated."""
+    weight_threshold: float = 1.0
+    """Minimum integration weight of a voxel used for meshing and surface points."""
+
+    def validate(self) -> None:
+        _require(0.005 <= self.voxel_size <= 0.5, "tsdf.voxel_size must be in [0.005, 0.5] m")
+        _require(1.0 <= self.trunc_voxels <= 20.0, "tsdf.trunc_voxels must be in [1, 20]")
+        _require(self.block_resolution in (4, 8, 16), "tsdf.block_resolution must be 4, 8 or 16")
+        _require(self.block_count >= 100, "tsdf.block_count must be at least 100")
+        _require(self.depth_max > 0, "tsdf.depth_max must be positive")
+        _require(self.weight_threshold >= 0, "tsdf.weight_threshold must be non-negative")
+
+
+@dataclass(frozen=True)
+class OccupancyConfig:
+    """The 3D occupancy grid: unknown / free / occupied, with free space carved along each ray."""
+
+    resolution: float = 0.1
+    """Cell edge in metres."""
+    ray_stride: int = 2
+    """Use every ray_stride-th pixel in each direction for the ray updates."""
+    log_odds_hit: float = 0.85
+    """Log-odds added to the cell of a depth return."""
+    log_odds_miss: float = -0.4
+    """Log-odds added to each cell a ray passes through before its return."""
+    log_odds_min: float = -2.0
+    """Lower clamp of the log-odds."""
+    log_odds_max: float = 3.5
+    """Upper clamp of the log-odds."""
+    occupied_threshold: float = 0.0
+    """Observed cells with log-odds above this are occupied, the rest free."""
+    margin: float = 0.5
+    """Margin in metres added around the scene bounds to size the grid."""
+
+    def validate(self) -> None:
+        _require(0.02 <= self.resolution <= 1.0, "occupancy.resolution must be in [0.02, 1.0] m")
+        _require(self.ray_stride >= 1, "occupancy.ray_stride must be at least 1")
+        _require(self.log_odds_hit > 0 > self.log_odds_miss, "occupancy.log_odds_hit must be positive and log_odds_miss negative")
+        _require(self.log_odds_min < self.occupied_threshold < self.log_odds_max, "occupancy.occupied_threshold must lie between log_odds_min and log_odds_max")
+        _require(self.margin >= 0, "occupancy.margin must be non-negative")
+
+
+@dataclass(frozen=True)
+class MetricsConfig:
+    """Geometry metrics between the reconstructed TSDF mesh and the ground truth."""
+
+    n_samples: int = 200_000
+    """Points sampled uniformly by area from each mesh."""
+    recall_threshold: float = 0.05
+    """Distance in metres under which a ground-truth point counts as recalled."""
+
+    def validate(self) -> None:
+        _require(self.n_samples >= 100, "metrics.n_samples must be at least 100")
+        _require(self.recall_threshold > 0, "metrics.recall_threshold must be positive")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """The whole configuration of one run."""
+
+    scene: str = "apartment"
+    """A built-in scene name (see `scanfleet scenes`) or a path to a mesh (PLY/OBJ/GLB)."""
+    robots: int = 4
+    """Number of robots."""
+    seed: int = 0
+    """Seed of the scene generator, noise models and every random choice."""
+    preset: str = "default"
+    """The preset these values started from: smoke, default or paper."""
+    sensor: SensorConfig = field(default_factory=SensorConfig)
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    capture: CaptureConfig = field(default_factory=CaptureConfig)
+    ingest: IngestConfig = field(default_factory=IngestConfig)
+    tsdf: TsdfConfig = field(default_factory=TsdfConfig)
+    occupancy: OccupancyConfig = field(default_factory=OccupancyConfig)
+    metrics: MetricsConfig = field(default_factory=MetricsConfig)
+
+    def validate(self) -> "RunConfig":
+        """Check every section; raise ConfigError naming the problem. Returns self."""
+        _require(bool(self.scene), "scene must be a scene name or a mesh path")
+        _require(1 <= self.robots <= 64, f"robots must be between 1 and 64, not {self.robots}")
+        _require(self.preset in PRESETS, f"preset must be one of {sorted(PRESETS)}, not {self.preset!r}")
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if dataclasses.is_dataclass(value):
+                value.validate()
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain nested dict (JSON-ready)."""
+        return dataclasses.asdict(self)
+
+    def section_json(self, name: str) -> str:
+        """Canonical JSON of one section, used in stage cache keys."""
+        return json.dumps(dataclasses.asdict(getattr(self, name)), sort_keys=True)
+
+
+# Presets are overrides on the defaults. smoke: tiny and fast for tests; default: what `make run`
+# uses; paper: the paper's budgets (600 views, four robots) at a larger image size.
+PRESETS: dict[str, dict[str, Any]] = {
+    "smoke": {
+        "scene": "studio",
+        "robots": 2,
+        "sensor.width": 64,
+        "sensor.height": 40,
+        "capture.views_per_iteration": 6,
+        "capture.view_budget": 48,
+        "capture.sweep_spacing": 1.5,
+        "tsdf.voxel_size": 0.05,
+        "tsdf.block_count": 4000,
+        "metrics.n_samples": 20_000,
+    },
+    "default": {},
+    "paper": {
+        "sensor.width": 320,
+        "sensor.height": 192,
+        "capture.view_budget": 600,
+        "tsdf.voxel_size": 0.02,
+        "tsdf.block_count": 80000,
+        "metrics.n_samples": 500_000,
+    },
+}
+
+
+def _require(condition: bool, message: str) -> None:
+    if not condition:
+        raise ConfigError(message)
+
+
+def _section_types() -> dict[str, type]:
+    return {f.name: f.type for f in fields(RunConfig)}
+
+
+def _resolve_type(owner: type, name: str) -> Any:
+    hints = typing.get_type_hints(owner)
+    return hints[name]
+
+
+def _coerce(value: Any, target: Any, key: str) -> Any:
+    """Convert a CLI/file value to the field's declared type, or raise ConfigError."""
+    origin = typing.get_origin(target)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(target) if a is not type(None)]
+        if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):
+            return None
+        return _coerce(value, args[0], key)
+    if origin is tuple:
+        items = value.split(",") if isinstance(value, str) else list(value)
+        item_type = typing.get_args(target)[0]
+        return tuple(_coerce(v, item_type, key) for v in items)
+    try:
+        if target is bool:
+            if isinstance(value, bool):
+                return value
+            text = str(value).strip().lower()
+            if text in ("1", "true", "yes", "on"):
+                return True
+            if text in ("0", "false", "no", "off"):
+                return False
+            raise ValueError(value)
+        if target is int:
+            if isinstance(value, bool):
+                raise ValueError(value)
+            if isinstance(value, float) and not value.is_integer():
+                raise ValueError(value)
+            return int(str(value).replace("_", "")) if isinstance(value, str) else int(value)
+        if target is float:
+            if isinstance(value, bool):
+                raise ValueError(value)
+            number = float(value)
+            if number != number or number in (float("inf"), float("-inf")):
+                raise ValueError(value)
+            return number
+        if target is str:
+            return str(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{key}: cannot read {value!r} as {getattr(target, '__name__', target)}") from None
+    raise ConfigError(f"{key}: unsupported field type {target}")
+
+
+def _suggest(word: str, options: list[str]) -> str:
+    close = difflib.get_close_matches(word, options, n=1, cutoff=0.5)
+    return f"; did you mean {close[0]!r}?" if close else f"; valid keys: {', '.join(sorted(options))}"
+
+
+def apply_overrides(config: RunConfig, overrides: dict[str, Any]) -> RunConfig:
+    """Return config with dotted-key overrides applied ('tsdf.voxel_size': 0.02, 'robots': 2), validated."""
+    sections = _section_types()
+    top_level = {f.name for f in fields(RunConfig) if not dataclasses.is_dataclass(getattr(config, f.name))}
+    updates: dict[str, dict[str, Any]] = {}
+    top_updates: dict[str, Any] = {}
+    for key, value in overrides.items():
+        parts = key.split(".")
+        if len(parts) == 1:
+            if parts[0] not in top_level:
+                raise ConfigError(f"unknown config key {key!r}" + _suggest(key, sorted(top_level) + sorted(set(sections) - top_level)))
+            top_updates[parts[0]] = _coerce(value, _resolve_type(RunConfig, parts[0]), key)
+            continue
+        if len(parts) != 2:
+            raise ConfigError(f"config key {key!r} must be 'section.key' or a top-level key")
+        section, name = parts
+        if section not in sections or section in top_level:
+            raise ConfigError(f"unknown config section {section!r} in {key!r}" + _suggest(section, sorted(set(sections) - top_level)))
+        section_obj = getattr(config, section)
+        names = [f.name for f in fields(section_obj)]
+        if name not in names:
+            raise ConfigError(f"unknown config key {key!r}" + _suggest(name, names).replace("'", f"'{section}.", 1))
+        updates.setdefault(section, {})[name] = _coerce(value, _resolve_type(type(section_obj), name), key)
+    new_sections = {s: replace(getattr(config, s), **vals) for s, vals in updates.items()}
+    return replace(config, **top_updates, **new_sections).validate()
+
+
+def parse_set_options(items: list[str]) -> dict[str, str]:
+    """Parse repeated `--set section.key=value` strings into a dict."""
+    result: dict[str, str] = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected section.key=value, for example --set tsdf.voxel_size=0.02")
+        key, value = item.split("=", 1)
+        result[key.strip()] = value.strip()
+    return result
+
+
+def _flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    flat: dict[str, Any] = {}
+    for key, value in data.items():
+        if isinstance(value, dict):
+            flat.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
+
+
+def load_config_file(path: str | Path) -> dict[str, Any]:
+    """Read a JSON or TOML config file into flat dotted overrides."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {path} does not exist")
+    text = path.read_text()
+    try:
+        if path.suffix == ".toml":
+            import tomllib
+
+            data = tomllib.loads(text)
+        else:
+            data = json.loads(text)
+    except Exception as exc:  # noqa: BLE001 - any parse error becomes a ConfigError
+        raise ConfigError(f"config file {path} could not be parsed: {exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path} must hold a table/object at its top level")
+    return _flatten(data)
+
+
+def build_config(preset: str = "default", config_file: str | None = None, overrides: dict[str, Any] | None = None) -> RunConfig:
+    """Defaults, then the preset, then a config file, then explicit overrides; validated."""
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r}" + _suggest(preset, sorted(PRESETS)))
+    config = apply_overrides(RunConfig(preset=preset), PRESETS[preset])
+    if config_file:
+        file_overrides = load_config_file(config_file)
+        file_overrides.pop("preset", None)
+        config = apply_overrides(config, file_overrides)
+    if overrides:
+        config = apply_overrides(config, overrides)
+    return config
+
+
+def config_from_dict(data: dict[str, Any]) -> RunConfig:
+    """Rebuild a RunConfig from its to_dict() form (for example a run's manifest); validated."""
+    flat = _flatten(data)
+    preset = flat.pop("preset", "default")
+    return apply_overrides(RunConfig(preset=preset), flat)

@@ -1,0 +1,184 @@
+"""The Arrow schema of every artifact, in one place; units and frames live in the field metadata.
+
+Conventions are those of `scanfleet.geometry`: world z up, metres; OpenCV cameras; poses are
+camera-to-world; time in int64 nanoseconds; images as PNG bytes (depth as 16-bit millimetres).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from scanfleet.errors import StoreError
+
+SCHEMA_VERSION = "1"
+
+
+def _f(name: str, dtype: pa.DataType, unit: str = "", frame: str = "", doc: str = "", nullable: bool = False) -> pa.Field:
+    meta = {k: v for k, v in (("unit", unit), ("frame", frame), ("doc", doc)) if v}
+    return pa.field(name, dtype, nullable=nullable, metadata=meta or None)
+
+
+def _pose_fields(frame: str = "world") -> list[pa.Field]:
+    """Camera-to-world pose as translation + unit quaternion (w, x, y, z)."""
+    return [
+        _f("tx", pa.float64(), "m", frame, "camera position"),
+        _f("ty", pa.float64(), "m", frame),
+        _f("tz", pa.float64(), "m", frame),
+        _f("qw", pa.float64(), "", f"camera-to-{frame}, OpenCV camera", "rotation quaternion w"),
+        _f("qx", pa.float64()),
+        _f("qy", pa.float64()),
+        _f("qz", pa.float64()),
+    ]
+
+
+def _schema(fields: list[pa.Field], doc: str) -> pa.Schema:
+    return pa.schema(fields, metadata={"doc": doc, "schema_version": SCHEMA_VERSION})
+
+
+FRAMES = _schema(
+    [
+        _f("robot", pa.int32(), doc="robot index, 0-based"),
+        _f("frame_index", pa.int32(), doc="index of the frame within the run"),
+        _f("time_ns", pa.int64(), "ns", doc="capture time"),
+        *_pose_fields(),
+        _f("width", pa.int32(), "px"),
+        _f("height", pa.int32(), "px"),
+        _f("fx", pa.float64(), "px"),
+        _f("fy", pa.float64(), "px"),
+        _f("cx", pa.float64(), "px"),
+        _f("cy", pa.float64(), "px"),
+        _f("rgb_png", pa.binary(), doc="8-bit RGB PNG"),
+        _f("depth_png", pa.binary(), "mm", doc="16-bit PNG of z-depth in millimetres, 0 = invalid"),
+        _f("instance_png", pa.binary(), doc="simulator only: 16-bit PNG of instance ids, read only by the simulated detector", nullable=True),
+    ],
+    "RGB-D frames with camera-to-world poses and pinhole intrinsics",
+)
+
+VIEWPOINTS = _schema(
+    [
+        _f("robot", pa.int32()),
+        _f("order", pa.int32(), doc="order of the view within the robot's batch"),
+        _f("time_ns", pa.int64(), "ns"),
+        _f("x", pa.float64(), "m", "world"),
+        _f("y", pa.float64(), "m", "world"),
+        _f("z", pa.float64(), "m", "world"),
+        _f("yaw", pa.float64(), "rad", "world", "about world z from +x"),
+        _f("pitch", pa.float64(), "rad", "world", "positive looks up"),
+    ],
+    "views requested from the frame source",
+)
+
+TSDF_VOXELS = _schema(
+    [
+        _f("ix", pa.int32(), "voxel", "world", "voxel index along x (position = index * voxel_size)"),
+        _f("iy", pa.int32(), "voxel", "world"),
+        _f("iz", pa.int32(), "voxel", "world"),
+        _f("tsdf", pa.float32(), "truncation units", doc="signed distance divided by the truncation distance"),
+        _f("weight", pa.float32()),
+        _f("r", pa.uint8()),
+        _f("g", pa.uint8()),
+        _f("b", pa.uint8()),
+    ],
+    "TSDF voxels with positive weight (snapshot of the VoxelBlockGrid)",
+)
+
+OCCUPANCY_CELLS = _schema(
+    [
+        _f("i", pa.int32(), "cell", "grid", "index along x from the grid origin"),
+        _f("j", pa.int32(), "cell", "grid"),
+        _f("k", pa.int32(), "cell", "grid"),
+        _f("log_odds", pa.float32()),
+        _f("state", pa.int8(), doc="1 free, 2 occupied (unknown cells are not stored)"),
+    ],
+    "observed cells of the occupancy grid; grid origin, resolution and shape in the metadata",
+)
+
+MESH_VERTICES = _schema(
+    [
+        _f("x", pa.float32(), "m", "world"),
+        _f("y", pa.float32(), "m", "world"),
+        _f("z", pa.float32(), "m", "world"),
+        _f("r", pa.uint8()),
+        _f("g", pa.uint8()),
+        _f("b", pa.uint8()),
+    ],
+    "vertices of the TSDF mesh",
+)
+
+MESH_TRIANGLES = _schema(
+    [_f("v0", pa.int32()), _f("v1", pa.int32()), _f("v2", pa.int32())],
+    "triangles of the TSDF mesh, as vertex indices",
+)
+
+TIMINGS = _schema(
+    [
+        _f("iteration", pa.int32()),
+        _f("stage", pa.string()),
+        _f("wall_s", pa.float64(), "s"),
+        _f("cache_hit", pa.bool_()),
+    ],
+    "wall time of each stage of an iteration and whether it came from the cache",
+)
+
+METRICS = _schema(
+    [
+        _f("name", pa.string()),
+        _f("value", pa.float64()),
+        _f("unit", pa.string()),
+        _f("doc", pa.string()),
+    ],
+    "run metrics in long form",
+)
+
+ARTIFACTS: dict[str, pa.Schema] = {
+    "frames": FRAMES,
+    "viewpoints": VIEWPOINTS,
+    "tsdf_voxels": TSDF_VOXELS,
+    "occupancy_cells": OCCUPANCY_CELLS,
+    "mesh_vertices": MESH_VERTICES,
+    "mesh_triangles": MESH_TRIANGLES,
+    "timings": TIMINGS,
+    "metrics": METRICS,
+}
+
+
+def make_table(artifact: str, columns: dict[str, Any], metadata: dict[str, str] | None = None) -> pa.Table:
+    """Build a table of the named artifact from column arrays, cast to its schema, with extra metadata."""
+    schema = ARTIFACTS[artifact]
+    missing = [f.name for f in schema if f.name not in columns and not f.nullable]
+    extra = sorted(set(columns) - set(schema.names))
+    if missing or extra:
+        raise StoreError(f"artifact {artifact!r}: missing columns {missing}, unexpected columns {extra}")
+    length = None
+    arrays = []
+    for f in schema:
+        values = columns.get(f.name)
+        if values is None:
+            if length is None:
+                length = len(next(iter(v for v in columns.values() if v is not None)))
+            arrays.append(pa.nulls(length, f.type))
+            continue
+        if isinstance(values, np.ndarray):
+            arrays.append(pa.array(values.astype(f.type.to_pandas_dtype(), copy=False) if pa.types.is_primitive(f.type) else values, type=f.type))
+        else:
+            arrays.append(pa.array(values, type=f.type))
+        length = len(arrays[-1])
+    meta = dict(schema.metadata or {})
+    meta.update({k.encode(): v.encode() for k, v in (metadata or {}).items()})
+    return pa.Table.from_arrays(arrays, schema=schema.with_metadata(meta))
+
+
+def empty_table(artifact: str, metadata: dict[str, str] | None = None) -> pa.Table:
+    """A zero-row table of the named artifact."""
+    schema = ARTIFACTS[artifact]
+    meta = dict(schema.metadata or {})
+    meta.update({k.encode(): v.encode() for k, v in (metadata or {}).items()})
+    return schema.empty_table().replace_schema_metadata(meta)
+
+
+def table_metadata(table: pa.Table) -> dict[str, str]:
+    """The table's schema metadata as a str dict."""
+    return {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items()}

@@ -1,0 +1,148 @@
+"""The TSDF map (ASH: Open3D's VoxelBlockGrid on the CPU) and its Parquet snapshots."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import open3d as o3d
+import open3d.core as o3c
+import pyarrow as pa
+
+from scanfleet.config import TsdfConfig
+from scanfleet.frames import DEPTH_SCALE, Frame
+from scanfleet.geometry import world_to_camera
+from scanfleet.schema import empty_table, make_table, table_metadata
+
+log = logging.getLogger(__name__)
+
+_CPU = o3c.Device("CPU:0")
+
+
+class TsdfMap:
+    """A VoxelBlockGrid with tsdf (float32), weight (uint16) and colour (uint16, 0-255) per voxel."""
+
+    def __init__(self, cfg: TsdfConfig):
+        self.cfg = cfg
+        self.grid = o3d.t.geometry.VoxelBlockGrid(
+            attr_names=("tsdf", "weight", "color"),
+            attr_dtypes=(o3c.float32, o3c.uint16, o3c.uint16),
+            attr_channels=((1), (1), (3)),
+            voxel_size=cfg.voxel_size,
+            block_resolution=cfg.block_resolution,
+            block_count=cfg.block_count,
+            device=_CPU,
+        )
+        self.frames_integrated = 0
+
+    def integrate(self, frame: Frame) -> None:
+        """Fuse one frame (depth in metres, pose camera-to-world) into the grid."""
+        depth_mm = np.clip(np.round(frame.depth * DEPTH_SCALE), 0, 65535).astype(np.uint16)
+        if not depth_mm.any():
+            log.warning("frame %d of robot %d has no valid depth; skipped by update_tsdf", frame.frame_index, frame.robot)
+            return
+        depth = o3d.t.geometry.Image(o3c.Tensor(depth_mm))
+        color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(frame.rgb, dtype=np.uint8)))
+        intrinsic = o3c.Tensor(frame.intrinsics.matrix, o3c.float64)
+        extrinsic = o3c.Tensor(world_to_camera(frame.pose), o3c.float64)
+        blocks = self.grid.compute_unique_block_coordinates(
+            depth, intrinsic, extrinsic, DEPTH_SCALE, self.cfg.depth_max, self.cfg.trunc_voxels)
+        self.grid.integrate(blocks, depth, color, intrinsic, intrinsic, extrinsic,
+                            DEPTH_SCALE, self.cfg.depth_max, self.cfg.trunc_voxels)
+        self.frames_integrated += 1
+
+    def extract_mesh(self) -> o3d.geometry.TriangleMesh:
+        """Marching-cubes mesh of the zero level set (legacy Open3D mesh with vertex colours in [0, 1])."""
+        if self.grid.hashmap().size() == 0:
+            return o3d.geometry.TriangleMesh()
+        return self.grid.extract_triangle_mesh(weight_threshold=self.cfg.weight_threshold).to_legacy()
+
+    def surface_points(self) -> np.ndarray:
+        """(P, 3) float32 points on the zero level set: the marching-cubes vertices (one per voxel-edge crossing)."""
+        # extract_point_cloud returned nothing on the CPU build here; the mesh vertices are the same crossings.
+        return np.asarray(self.extract_mesh().vertices, dtype=np.float32).reshape(-1, 3)
+
+    # -- snapshots ------------------------------------------------------------------------------
+
+    def to_table(self) -> pa.Table:
+        """Snapshot of every voxel with positive weight (schema `tsdf_voxels`)."""
+        meta = {"voxel_size": str(self.cfg.voxel_size), "block_resolution": str(self.cfg.block_resolution),
+                "frames_integrated": str(self.frames_integrated)}
+        if self.grid.hashmap().size() == 0:
+            return empty_table("tsdf_voxels", meta)
+        r = self.cfg.block_resolution
+        weight = self.grid.attribute("weight").reshape((-1,)).numpy()
+        _, flat = self.grid.voxel_coordinates_and_flattened_indices()
+        flat = flat.numpy()
+        flat = flat[weight[flat] > 0]
+        buf, local = np.divmod(flat, r**3)
+        lz, rem = np.divmod(local, r * r)
+        ly, lx = np.divmod(rem, r)
+        hashmap = self.grid.hashmap()
+        block_keys = hashmap.key_tensor().numpy()[buf]
+        ijk = block_keys.astype(np.int64) * r + np.stack([lx, ly, lz], axis=1)
+        tsdf = self.grid.attribute("tsdf").reshape((-1,)).numpy()[flat]
+        color = self.grid.attribute("color").reshape((-1, 3)).numpy()[flat]
+        order = np.lexsort((ijk[:, 0], ijk[:, 1], ijk[:, 2]))  # deterministic row order
+        ijk, tsdf, color, w = ijk[order], tsdf[order], color[order], weight[flat][order]
+        return make_table("tsdf_voxels", {
+            "ix": ijk[:, 0].astype(np.int32), "iy": ijk[:, 1].astype(np.int32), "iz": ijk[:, 2].astype(np.int32),
+            "tsdf": tsdf.astype(np.float32), "weight": w.astype(np.float32),
+            "r": np.clip(color[:, 0], 0, 255).astype(np.uint8), "g": np.clip(color[:, 1], 0, 255).astype(np.uint8),
+            "b": np.clip(color[:, 2], 0, 255).astype(np.uint8)}, meta)
+
+    @classmethod
+    def from_table(cls, table: pa.Table, cfg: TsdfConfig) -> "TsdfMap":
+        """Restore a map from a `tsdf_voxels` snapshot made with the same voxel size and block resolution."""
+        tsdf_map = cls(cfg)
+        meta = table_metadata(table)
+        if "voxel_size" in meta and abs(float(meta["voxel_size"]) - cfg.voxel_size) > 1e-9:
+            from scanfleet.errors import StoreError
+
+            raise StoreError(f"TSDF snapshot has voxel size {meta['voxel_size']} but the config asks for {cfg.voxel_size}")
+        tsdf_map.frames_integrated = int(meta.get("frames_integrated", 0))
+        if table.num_rows == 0:
+            return tsdf_map
+        r = cfg.block_resolution
+        ijk = np.stack([table["ix"].to_numpy(), table["iy"].to_numpy(), table["iz"].to_numpy()], axis=1).astype(np.int64)
+        block, local = np.divmod(ijk, r)
+        unique_blocks, inverse = np.unique(block, axis=0, return_inverse=True)
+        buf, _ = tsdf_map.grid.hashmap().activate(o3c.Tensor(unique_blocks.astype(np.int32)))
+        buf = buf.numpy().astype(np.int64)
+        flat = buf[inverse.reshape(-1)] * r**3 + (local[:, 2] * r + local[:, 1]) * r + local[:, 0]
+        tsdf_attr = tsdf_map.grid.attribute("tsdf").reshape((-1,))
+        weight_attr = tsdf_map.grid.attribute("weight").reshape((-1,))
+        color_attr = tsdf_map.grid.attribute("color").reshape((-1, 3))
+        index = o3c.Tensor(flat)
+        tsdf_attr[index] = o3c.Tensor(table["tsdf"].to_numpy().astype(np.float32))
+        weight_attr[index] = o3c.Tensor(np.round(table["weight"].to_numpy()).astype(np.uint16))
+        rgb = np.stack([table[c].to_numpy() for c in ("r", "g", "b")], axis=1).astype(np.uint16)
+        color_attr[index] = o3c.Tensor(rgb)
+        return tsdf_map
+
+
+def update_tsdf(tsdf_map: TsdfMap, frames: list[Frame]) -> TsdfMap:
+    """Fuse frames into the TSDF map in place and return it."""
+    for frame in frames:
+        tsdf_map.integrate(frame)
+    return tsdf_map
+
+
+def mesh_to_tables(mesh: o3d.geometry.TriangleMesh) -> tuple[pa.Table, pa.Table]:
+    """A legacy mesh -> (`mesh_vertices`, `mesh_triangles`) tables."""
+    v = np.asarray(mesh.vertices, dtype=np.float32).reshape(-1, 3)
+    c = (np.asarray(mesh.vertex_colors).reshape(-1, 3) * 255).round().astype(np.uint8) if mesh.has_vertex_colors() else np.zeros((len(v), 3), np.uint8)
+    t = np.asarray(mesh.triangles, dtype=np.int32).reshape(-1, 3)
+    vertices = make_table("mesh_vertices", {"x": v[:, 0], "y": v[:, 1], "z": v[:, 2], "r": c[:, 0], "g": c[:, 1], "b": c[:, 2]})
+    triangles = make_table("mesh_triangles", {"v0": t[:, 0], "v1": t[:, 1], "v2": t[:, 2]})
+    return vertices, triangles
+
+
+def tables_to_mesh(vertices: pa.Table, triangles: pa.Table) -> o3d.geometry.TriangleMesh:
+    """(`mesh_vertices`, `mesh_triangles`) tables -> a legacy Open3D mesh."""
+    mesh = o3d.geometry.TriangleMesh()
+    v = np.stack([vertices[c].to_numpy() for c in ("x", "y", "z")], axis=1).astype(np.float64)
+    mesh.vertices = o3d.utility.Vector3dVector(v)
+    mesh.vertex_colors = o3d.utility.Vector3dVector(np.stack([vertices[c].to_numpy() for c in ("r", "g", "b")], axis=1) / 255.0)
+    mesh.triangles = o3d.utility.Vector3iVector(np.stack([triangles[c].to_numpy() for c in ("v0", "v1", "v2")], axis=1).astype(np.int32))
+    return mesh
