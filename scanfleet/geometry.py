@@ -167,8 +167,8 @@ def c2w_from_colmap(qvec_wxyz: np.ndarray, tvec: np.ndarray) -> np.ndarray:
 
 def pixel_rays(intr: Intrinsics, stride: int = 1) -> np.ndarray:
     """(H', W', 3) unit-z ray directions in the camera frame through pixel centres (every stride-th pixel)."""
-    u = np.arange(stride / 2.0, intr.width, stride)
-    v = np.arange(stride / 2.0, intr.height, stride)
+    u = np.arange(stride // 2, intr.width, stride) + 0.5
+    v = np.arange(stride // 2, intr.height, stride) + 0.5
     uu, vv = np.meshgrid(u, v)
     return np.stack([(uu - intr.cx) / intr.fx, (vv - intr.cy) / intr.fy, np.ones_like(uu)], axis=-1)
 

@@ -34,6 +34,7 @@ class TsdfMap:
             device=_CPU,
         )
         self.frames_integrated = 0
+        self.touched_blocks: list[np.ndarray] = []  # block keys integrated since the last snapshot
 
     def integrate(self, frame: Frame) -> None:
         """Fuse one frame (depth in metres, pose camera-to-world) into the grid."""
@@ -49,6 +50,7 @@ class TsdfMap:
             depth, intrinsic, extrinsic, DEPTH_SCALE, self.cfg.depth_max, self.cfg.trunc_voxels)
         self.grid.integrate(blocks, depth, color, intrinsic, intrinsic, extrinsic,
                             DEPTH_SCALE, self.cfg.depth_max, self.cfg.trunc_voxels)
+        self.touched_blocks.append(blocks.numpy())
         self.frames_integrated += 1
 
     def extract_mesh(self) -> o3d.geometry.TriangleMesh:
@@ -64,60 +66,78 @@ class TsdfMap:
 
     # -- snapshots ------------------------------------------------------------------------------
 
-    def to_table(self) -> pa.Table:
-        """Snapshot of every voxel with positive weight (schema `tsdf_voxels`)."""
-        meta = {"voxel_size": str(self.cfg.voxel_size), "block_resolution": str(self.cfg.block_resolution),
-                "frames_integrated": str(self.frames_integrated)}
-        if self.grid.hashmap().size() == 0:
-            return empty_table("tsdf_voxels", meta)
+    def to_table(self, only_touched: bool = False) -> pa.Table:
+        """Snapshot of the voxels with positive weight (schema `tsdf_voxels`).
+
+        With only_touched, just the blocks integrated since the last snapshot (a delta: complete
+        blocks, so applying deltas in order rebuilds the map); the touched set is then reset.
+        """
+        meta = {"voxel_size": repr(self.cfg.voxel_size), "block_resolution": str(self.cfg.block_resolution),
+                "frames_integrated": str(self.frames_integrated), "delta": str(only_touched).lower()}
+        hashmap = self.grid.hashmap()
+        if only_touched:
+            keys = np.unique(np.concatenate(self.touched_blocks), axis=0) if self.touched_blocks else np.zeros((0, 3), np.int32)
+            self.touched_blocks = []
+            if not len(keys):
+                return empty_table("tsdf_voxels", meta)
+            buf_t, found = hashmap.find(o3c.Tensor(keys.astype(np.int32)))
+            bufs = buf_t.numpy().astype(np.int64)[found.numpy()]
+        else:
+            if hashmap.size() == 0:
+                return empty_table("tsdf_voxels", meta)
+            bufs = hashmap.active_buf_indices().numpy().astype(np.int64)
         r = self.cfg.block_resolution
-        weight = self.grid.attribute("weight").reshape((-1,)).numpy()
-        _, flat = self.grid.voxel_coordinates_and_flattened_indices()
-        flat = flat.numpy()
-        flat = flat[weight[flat] > 0]
-        buf, local = np.divmod(flat, r**3)
+        n = r**3
+        flat = (bufs[:, None] * n + np.arange(n)[None, :]).reshape(-1)
+        weight = self.grid.attribute("weight").reshape((-1,)).numpy()[flat]
+        keep = weight > 0
+        flat, weight = flat[keep], weight[keep]
+        buf, local = np.divmod(flat, n)
         lz, rem = np.divmod(local, r * r)
         ly, lx = np.divmod(rem, r)
-        hashmap = self.grid.hashmap()
         block_keys = hashmap.key_tensor().numpy()[buf]
         ijk = block_keys.astype(np.int64) * r + np.stack([lx, ly, lz], axis=1)
         tsdf = self.grid.attribute("tsdf").reshape((-1,)).numpy()[flat]
         color = self.grid.attribute("color").reshape((-1, 3)).numpy()[flat]
         order = np.lexsort((ijk[:, 0], ijk[:, 1], ijk[:, 2]))  # deterministic row order
-        ijk, tsdf, color, w = ijk[order], tsdf[order], color[order], weight[flat][order]
+        ijk, tsdf, color, weight = ijk[order], tsdf[order], color[order], weight[order]
         return make_table("tsdf_voxels", {
             "ix": ijk[:, 0].astype(np.int32), "iy": ijk[:, 1].astype(np.int32), "iz": ijk[:, 2].astype(np.int32),
-            "tsdf": tsdf.astype(np.float32), "weight": w.astype(np.float32),
+            "tsdf": tsdf.astype(np.float32), "weight": weight.astype(np.float32),
             "r": np.clip(color[:, 0], 0, 255).astype(np.uint8), "g": np.clip(color[:, 1], 0, 255).astype(np.uint8),
             "b": np.clip(color[:, 2], 0, 255).astype(np.uint8)}, meta)
 
-    @classmethod
-    def from_table(cls, table: pa.Table, cfg: TsdfConfig) -> "TsdfMap":
-        """Restore a map from a `tsdf_voxels` snapshot made with the same voxel size and block resolution."""
-        tsdf_map = cls(cfg)
+    def apply_table(self, table: pa.Table) -> None:
+        """Write a `tsdf_voxels` snapshot or delta into the grid (its voxels replace what is there)."""
         meta = table_metadata(table)
-        if "voxel_size" in meta and abs(float(meta["voxel_size"]) - cfg.voxel_size) > 1e-9:
+        if "voxel_size" in meta and abs(float(meta["voxel_size"]) - self.cfg.voxel_size) > 1e-9:
             from scanfleet.errors import StoreError
 
-            raise StoreError(f"TSDF snapshot has voxel size {meta['voxel_size']} but the config asks for {cfg.voxel_size}")
-        tsdf_map.frames_integrated = int(meta.get("frames_integrated", 0))
+            raise StoreError(f"TSDF snapshot has voxel size {meta['voxel_size']} but the config asks for {self.cfg.voxel_size}")
+        self.frames_integrated = int(meta.get("frames_integrated", self.frames_integrated))
         if table.num_rows == 0:
-            return tsdf_map
-        r = cfg.block_resolution
+            return
+        r = self.cfg.block_resolution
         ijk = np.stack([table["ix"].to_numpy(), table["iy"].to_numpy(), table["iz"].to_numpy()], axis=1).astype(np.int64)
         block, local = np.divmod(ijk, r)
         unique_blocks, inverse = np.unique(block, axis=0, return_inverse=True)
-        buf, _ = tsdf_map.grid.hashmap().activate(o3c.Tensor(unique_blocks.astype(np.int32)))
-        buf = buf.numpy().astype(np.int64)
+        keys = o3c.Tensor(unique_blocks.astype(np.int32))
+        self.grid.hashmap().activate(keys)
+        buf_t, _ = self.grid.hashmap().find(keys)
+        buf = buf_t.numpy().astype(np.int64)
         flat = buf[inverse.reshape(-1)] * r**3 + (local[:, 2] * r + local[:, 1]) * r + local[:, 0]
-        tsdf_attr = tsdf_map.grid.attribute("tsdf").reshape((-1,))
-        weight_attr = tsdf_map.grid.attribute("weight").reshape((-1,))
-        color_attr = tsdf_map.grid.attribute("color").reshape((-1, 3))
         index = o3c.Tensor(flat)
-        tsdf_attr[index] = o3c.Tensor(table["tsdf"].to_numpy().astype(np.float32))
-        weight_attr[index] = o3c.Tensor(np.round(table["weight"].to_numpy()).astype(np.uint16))
+        self.grid.attribute("tsdf").reshape((-1,))[index] = o3c.Tensor(table["tsdf"].to_numpy().astype(np.float32))
+        self.grid.attribute("weight").reshape((-1,))[index] = o3c.Tensor(np.round(table["weight"].to_numpy()).astype(np.uint16))
         rgb = np.stack([table[c].to_numpy() for c in ("r", "g", "b")], axis=1).astype(np.uint16)
-        color_attr[index] = o3c.Tensor(rgb)
+        self.grid.attribute("color").reshape((-1, 3))[index] = o3c.Tensor(rgb)
+
+    @classmethod
+    def from_tables(cls, tables: list[pa.Table], cfg: TsdfConfig) -> "TsdfMap":
+        """Rebuild a map from a full snapshot or from deltas applied in order."""
+        tsdf_map = cls(cfg)
+        for table in tables:
+            tsdf_map.apply_table(table)
         return tsdf_map
 
 

@@ -1,0 +1,40 @@
+# `make run` and `make test` set everything up on a fresh machine (Debian's libusb for Open3D,
+# a .venv with torch's CPU build installed first, then the package) and then run.
+SHELL := /bin/bash
+.SHELLFLAGS := -eo pipefail -c
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+# pip's find-links on this kind of machine print one harmless warning per package; keep the log readable
+QUIET_PIP := 2>&1 | { grep -v "WARNING: Location 'file:" || true; }
+
+.PHONY: run test test-all bench setup clean
+
+$(STAMP): pyproject.toml
+	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0; then \
+	  echo "installing Debian's libusb-1.0-0 (Open3D needs it)"; \
+	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && apt-get install -y -qq libusb-1.0-0 >/dev/null; \
+	  elif command -v sudo >/dev/null; then sudo apt-get update -qq && sudo apt-get install -y -qq libusb-1.0-0 >/dev/null; \
+	  else echo "please install the Debian package libusb-1.0-0 (apt-get install libusb-1.0-0)"; exit 1; fi; fi
+	@test -x $(PY) || python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip $(QUIET_PIP)
+	$(PY) -m pip install -q torch==2.13.0 $(QUIET_PIP)
+	$(PY) -m pip install -q -e ".[test,dask]" $(QUIET_PIP)
+	@touch $(STAMP)
+
+setup: $(STAMP)
+
+run: $(STAMP)
+	$(VENV)/bin/scanfleet run --scene apartment --robots 4
+
+test: $(STAMP)
+	$(PY) -m pytest -q -m "not slow"
+
+test-all: $(STAMP)
+	$(PY) -m pytest -q
+
+bench: $(STAMP)
+	for script in bench/bench_*.py; do echo "== $$script"; $(PY) $$script; done
+
+clean:
+	rm -rf $(VENV) .pytest_cache

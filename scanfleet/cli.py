@@ -1,0 +1,172 @@
+"""The `scanfleet` command line."""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from scanfleet.errors import ScanfleetError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="Multi-robot autonomous 3D reconstruction: simulate, run, inspect and export.")
+log = logging.getLogger("scanfleet")
+
+
+def _setup_logging(verbose: bool) -> None:
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)-7s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    logging.getLogger("scanfleet").setLevel(logging.DEBUG if verbose else logging.INFO)
+
+
+def _fail(exc: Exception) -> None:
+    typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(2)
+
+
+SceneOpt = typer.Option(None, "--scene", help="built-in scene name (see `scanfleet scenes`) or a mesh file (PLY/OBJ/GLB)")
+RobotsOpt = typer.Option(None, "--robots", help="number of robots")
+PresetOpt = typer.Option("default", "--preset", help="smoke (tiny, for tests) | default (what `make run` uses) | paper")
+OutOpt = typer.Option(Path("runs"), "--out", help="runs are written to OUT/<run_id>/")
+SeedOpt = typer.Option(None, "--seed", help="seed of the scene generator and every random choice")
+SetOpt = typer.Option(None, "--set", help="override a config field: --set section.key=value (repeatable)")
+ConfigOpt = typer.Option(None, "--config", help="a JSON or TOML config file (applied after the preset, before --set)")
+
+
+def build_run_config(scene, robots, preset, seed, set_, config_file, trajectory=None):
+    """The effective run config from the shared CLI options."""
+    from scanfleet.config import build_config, parse_set_options
+
+    overrides = {}
+    if scene is not None:
+        overrides["scene"] = scene
+    if robots is not None:
+        overrides["robots"] = robots
+    if seed is not None:
+        overrides["seed"] = seed
+    if trajectory is not None:
+        overrides["capture.source"] = "trajectory"
+        overrides["capture.trajectory"] = str(Path(trajectory).resolve())
+    overrides.update(parse_set_options(set_ or []))
+    return build_config(preset, str(config_file) if config_file else None, overrides)
+
+
+@app.command()
+def scenes(export: Optional[str] = typer.Option(None, "--export", help="write this scene's ground-truth mesh and instance table"),
+           out: Path = typer.Option(Path("."), "--out", help="folder for --export"),
+           seed: int = typer.Option(0, "--seed")) -> None:
+    """List the built-in scenes, or export one's ground truth (mesh PLY and instances Parquet)."""
+    _setup_logging(False)
+    try:
+        from scanfleet.datasets.scenes import list_scenes, load_scene
+
+        if export:
+            import pyarrow.parquet as pq
+
+            scene = load_scene(export, seed=seed)
+            out.mkdir(parents=True, exist_ok=True)
+            scene.export_mesh(out / f"{scene.name}_gt.ply")
+            pq.write_table(scene.instances_table(), out / f"{scene.name}_instances.parquet")
+            typer.echo(f"wrote {out / (scene.name + '_gt.ply')} and {out / (scene.name + '_instances.parquet')}")
+            return
+        for name in list_scenes():
+            scene = load_scene(name, seed=seed)
+            typer.echo(f"{name:10s} {scene.floor_area():6.1f} m^2  {len(scene.rooms):2d} rooms  "
+                       f"{scene.instances_table().num_rows:3d} instances")
+    except ScanfleetError as exc:
+        _fail(exc)
+
+
+@app.command()
+def run(scene: Optional[str] = SceneOpt, robots: Optional[int] = RobotsOpt, preset: str = PresetOpt, out: Path = OutOpt,
+        seed: Optional[int] = SeedOpt, set_: Optional[List[str]] = SetOpt, config: Optional[Path] = ConfigOpt,
+        trajectory: Optional[Path] = typer.Option(None, "--trajectory", help="scripted capture: Parquet/CSV of poses per robot"),
+        run_id: Optional[str] = typer.Option(None, "--run-id", help="name of the run folder (default: from the config)"),
+        resume: Optional[str] = typer.Option(None, "--resume", help="resume the run with this id from its last completed stage"),
+        no_prefect: bool = typer.Option(False, "--no-prefect", help="run the stages inline, without a Prefect flow"),
+        verbose: bool = typer.Option(False, "--verbose", "-v")) -> None:
+    """Run the reconstruction flow on a scene and print a summary."""
+    _setup_logging(verbose)
+    try:
+        from scanfleet.pipeline import resume_config, run_reconstruction
+
+        if resume:
+            cfg = resume_config(out, resume)
+            run_id = resume
+        else:
+            cfg = build_run_config(scene, robots, preset, seed, set_, config, trajectory)
+        if no_prefect:
+            summary = run_reconstruction(cfg, out, run_id, resume=bool(resume))
+            result = {**summary.__dict__, "run_dir": str(summary.run_dir)}
+        else:
+            from scanfleet.flows.reconstruct import reconstruct_flow
+
+            result = reconstruct_flow(cfg.to_dict(), str(out), run_id, bool(resume))
+    except ScanfleetError as exc:
+        _fail(exc)
+    _print_summary(result)
+
+
+def _print_summary(result: dict) -> None:
+    typer.echo(f"\nrun {result['run_id']}: {result['iterations']} iterations, {result['views']} views, "
+               f"{result['wall_s']:.1f} s ({result['stages_recomputed']} stages computed, {result['stages_cached']} cached)")
+    typer.echo(f"  folder: {result['run_dir']}")
+    for name, value in result["metrics"].items():
+        typer.echo(f"  {name:28s} {value:.4g}")
+
+
+@app.command()
+def export(run_id: str = typer.Argument(..., help="run id (folder name under --out)"), out: Path = OutOpt,
+           to: Optional[Path] = typer.Option(None, "--to", help="destination folder (default: RUN/export)")) -> None:
+    """Write a finished run's TSDF mesh as PLY."""
+    _setup_logging(False)
+    try:
+        import open3d as o3d
+
+        from scanfleet.stages.tsdf import tables_to_mesh
+        from scanfleet.store import RunStore, read_verified
+
+        store = RunStore(out, run_id)
+        store.read_manifest()
+        final = store.final_dir
+        if not (final / "mesh_vertices.parquet").is_file():
+            raise ScanfleetError(f"run {run_id} has no final mesh yet; finish it with `scanfleet run --resume {run_id}`")
+        mesh = tables_to_mesh(read_verified(final / "mesh_vertices.parquet", None), read_verified(final / "mesh_triangles.parquet", None))
+        dest = to or store.run_dir / "export"
+        dest.mkdir(parents=True, exist_ok=True)
+        o3d.io.write_triangle_mesh(str(dest / "tsdf_mesh.ply"), mesh)
+        typer.echo(f"wrote {dest / 'tsdf_mesh.ply'} ({len(mesh.vertices)} vertices, {len(mesh.triangles)} triangles)")
+    except ScanfleetError as exc:
+        _fail(exc)
+
+
+@app.command()
+def inspect(run_id: str = typer.Argument(..., help="run id (folder name under --out)"), out: Path = OutOpt) -> None:
+    """Print a run's status, metrics and pictures."""
+    _setup_logging(False)
+    try:
+        from scanfleet.metrics import metrics_dict
+        from scanfleet.store import RunStore, read_verified
+
+        store = RunStore(out, run_id)
+        manifest = store.read_manifest()
+        typer.echo(f"run {run_id}: {manifest.get('status')}, {manifest.get('iterations_done', 0)} iterations, "
+                   f"{manifest.get('views_done', 0)} views; scene {manifest['config']['scene']}, {manifest['config']['robots']} robots")
+        metrics_path = store.final_dir / "metrics.parquet"
+        if metrics_path.is_file():
+            for name, value in metrics_dict(read_verified(metrics_path, None)).items():
+                typer.echo(f"  {name:28s} {value:.4g}")
+        for png in sorted(store.final_dir.glob("*.png")):
+            typer.echo(f"  picture: {png}")
+    except ScanfleetError as exc:
+        _fail(exc)
+
+
+def main() -> None:  # pragma: no cover
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(app())

@@ -1,0 +1,38 @@
+"""The `reconstruct` Prefect flow: each stage of each iteration runs as a Prefect task."""
+
+from __future__ import annotations
+
+import scanfleet.flows  # noqa: F401  (Prefect defaults before prefect is imported)
+
+from typing import Any, Callable
+
+from prefect import flow, task
+from prefect.cache_policies import NO_CACHE
+
+from scanfleet.config import config_from_dict
+from scanfleet.pipeline import RunSummary, run_reconstruction
+
+
+class PrefectExecutor:
+    """Submits each stage as a Prefect task on the flow's task runner (threads by default).
+
+    Caching is the run store's (content-addressed Parquet artifacts), so Prefect's own cache and
+    result persistence are off for these tasks.
+    """
+
+    def __init__(self) -> None:
+        self._tasks: dict[str, Any] = {}
+
+    def submit(self, name: str, fn: Callable, *args: Any):
+        if name not in self._tasks:
+            self._tasks[name] = task(fn, name=name, cache_policy=NO_CACHE, persist_result=False, log_prints=False)
+        return self._tasks[name].submit(*args)
+
+
+@flow(name="reconstruct", log_prints=False, validate_parameters=False)
+def reconstruct_flow(config: dict, out_dir: str = "runs", run_id: str | None = None, resume: bool = False,
+                     progress: bool = True) -> dict:
+    """Run or resume one reconstruction; returns the run summary as a dict."""
+    summary: RunSummary = run_reconstruction(config_from_dict(config), out_dir, run_id, resume,
+                                             executor=PrefectExecutor(), progress=progress)
+    return {**summary.__dict__, "run_dir": str(summary.run_dir)}

@@ -1,0 +1,313 @@
+"""One run: iterations of cached stages over a frame source, map state carried between iterations.
+
+This module wires stage functions to the run store; it knows nothing of Prefect. A flow passes an
+executor whose `submit(name, fn, *args)` runs a stage as a Prefect task (so independent stages
+run concurrently); tests and scripts use the inline executor.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import logging
+import platform
+import time
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Callable, Protocol
+
+import numpy as np
+import pyarrow as pa
+
+from scanfleet import __version__
+from scanfleet.config import RunConfig, config_from_dict
+from scanfleet.errors import InputError, StoreError
+from scanfleet.frames import frames_to_table, table_to_frames
+from scanfleet.stages import ingest as ingest_module
+from scanfleet.stages import occupancy as occupancy_module
+from scanfleet.stages import tsdf as tsdf_module
+from scanfleet.stages.ingest import ingest
+from scanfleet.stages.occupancy import OccupancyGrid, update_occupancy
+from scanfleet.stages.tsdf import TsdfMap, mesh_to_tables, update_tsdf
+from scanfleet.store import RunStore, StageOutputs, code_version, run_stage, sha256_bytes, table_to_parquet_bytes
+
+log = logging.getLogger(__name__)
+
+DEPENDENCIES = ("numpy", "scipy", "pyarrow", "open3d-cpu", "open3d", "torch", "prefect", "rosbags", "pycolmap", "ortools")
+
+
+class Executor(Protocol):
+    """Runs a stage call, possibly concurrently; the result object has `.result()`."""
+
+    def submit(self, name: str, fn: Callable, *args: Any) -> Any: ...
+
+
+class _Done:
+    def __init__(self, value: Any):
+        self._value = value
+
+    def result(self) -> Any:
+        return self._value
+
+
+class InlineExecutor:
+    """Runs each stage immediately in the calling thread."""
+
+    def submit(self, name: str, fn: Callable, *args: Any) -> _Done:
+        return _Done(fn(*args))
+
+
+def _versions() -> dict[str, str]:
+    versions = {"python": platform.python_version(), "scanfleet": __version__}
+    for name in DEPENDENCIES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            continue
+    return versions
+
+
+def default_run_id(config: RunConfig) -> str:
+    """A run id that is the same for the same config: <scene>-<preset>-r<robots>-s<seed>-<config hash>."""
+    digest = hashlib.sha256(json.dumps(config.to_dict(), sort_keys=True).encode()).hexdigest()[:8]
+    scene = Path(config.scene).stem if ("/" in config.scene or "." in config.scene) else config.scene
+    return f"{scene}-{config.preset}-r{config.robots}-s{config.seed}-{digest}"
+
+
+@dataclass
+class MapState:
+    """The maps in memory and the cache key of the update that produced them ('' = empty maps)."""
+
+    tsdf: TsdfMap
+    occupancy: OccupancyGrid
+    key: str = ""
+
+
+@dataclass
+class RunContext:
+    """Everything a run's stages share: config, store, scene, frame source."""
+
+    config: RunConfig
+    store: RunStore
+    scene: Any
+    source: Any
+    timings: list[dict[str, Any]] = field(default_factory=list)
+
+
+@dataclass
+class RunSummary:
+    """What a finished run reports."""
+
+    run_id: str
+    run_dir: Path
+    iterations: int
+    views: int
+    wall_s: float
+    metrics: dict[str, float]
+    stages_recomputed: int
+    stages_cached: int
+
+
+# -- stage wrappers: plain stage functions + the store --------------------------------------------
+
+
+def ingest_stage(ctx: RunContext, iteration: int, viewpoints: pa.Table, first_frame_index: int) -> StageOutputs:
+    """Render (or read) the requested views and store them as the frames table."""
+    inputs = {"viewpoints": sha256_bytes(table_to_parquet_bytes(viewpoints)), "source": ctx.source.identity(),
+              "first_frame_index": str(first_frame_index)}
+
+    def compute():
+        table = ingest(ctx.source.capture(viewpoints, first_frame_index), ctx.config.ingest)
+        # downstream stages read the stored (PNG, millimetre) frames, so a resumed run sees the same data
+        return {"viewpoints": viewpoints, "frames": table}, table_to_frames(table)
+
+    return _timed(ctx, iteration, "ingest", lambda: run_stage(
+        ctx.store, iteration, "ingest", ctx.config.section_json("ingest"),
+        code_version(ingest_module, frames_to_table), inputs, compute))
+
+
+def update_tsdf_stage(ctx: RunContext, iteration: int, ingested: StageOutputs, maps: MapState, previous_key: str) -> StageOutputs:
+    """Fuse the iteration's frames into the TSDF (ASH) and the occupancy grid; store a TSDF delta and the grid."""
+    cfg = ctx.config
+    inputs = {"frames": ingested.hashes["frames"], "previous": previous_key}
+    config_json = json.dumps({"tsdf": cfg.section_json("tsdf"), "occupancy": cfg.section_json("occupancy")}, sort_keys=True)
+
+    def compute():
+        if maps.key != previous_key:
+            _restore_maps(ctx, maps, iteration - 1)
+        frames = ingested.value if ingested.value is not None else table_to_frames(ingested.table("frames"))
+        update_tsdf(maps.tsdf, frames)
+        update_occupancy(maps.occupancy, frames)
+        return {"tsdf_voxels": maps.tsdf.to_table(only_touched=True), "occupancy_cells": maps.occupancy.to_table()}, None
+
+    out = _timed(ctx, iteration, "update_tsdf", lambda: run_stage(
+        ctx.store, iteration, "update_tsdf", config_json, code_version(tsdf_module, occupancy_module), inputs, compute))
+    if not out.cache_hit:
+        maps.key = out.key
+    return out
+
+
+def _timed(ctx: RunContext, iteration: int, stage: str, fn: Callable[[], StageOutputs]) -> StageOutputs:
+    start = time.perf_counter()
+    out = fn()
+    ctx.timings.append({"iteration": iteration, "stage": stage, "wall_s": time.perf_counter() - start, "cache_hit": out.cache_hit})
+    log.info("iter %d %-12s %s %.2fs", iteration, stage, "cached " if out.cache_hit else "computed", time.perf_counter() - start)
+    return out
+
+
+def new_maps(ctx: RunContext) -> MapState:
+    """Empty maps sized from the scene bounds."""
+    lo, hi = ctx.scene.bounds
+    return MapState(TsdfMap(ctx.config.tsdf), OccupancyGrid.for_bounds(lo, hi, ctx.config.occupancy))
+
+
+def _restore_maps(ctx: RunContext, maps: MapState, last_iteration: int) -> None:
+    """Rebuild the in-memory maps from the stored snapshots of iterations 0..last_iteration."""
+    fresh = new_maps(ctx)
+    deltas = []
+    for it in range(last_iteration + 1):
+        out = ctx.store.outputs(it, "update_tsdf")
+        if out is None:
+            raise StoreError(f"cannot restore the maps: iteration {it} has no completed update_tsdf; resume the run")
+        deltas.append(out.table("tsdf_voxels"))
+    maps.tsdf = TsdfMap.from_tables(deltas, ctx.config.tsdf) if deltas else fresh.tsdf
+    if last_iteration >= 0:
+        last = ctx.store.outputs(last_iteration, "update_tsdf")
+        maps.occupancy = OccupancyGrid.from_table(last.table("occupancy_cells"), ctx.config.occupancy)
+        maps.key = last.key
+    else:
+        maps.occupancy, maps.key = fresh.occupancy, ""
+    log.info("restored the maps from %d stored iterations", last_iteration + 1)
+
+
+# -- the run --------------------------------------------------------------------------------------
+
+
+def open_run(config: RunConfig, out_dir: str | Path, run_id: str | None = None, resume: bool = False) -> RunStore:
+    """Create the run folder and manifest, or reopen it for resuming (discarding incomplete stages)."""
+    run_id = run_id or default_run_id(config)
+    store = RunStore(out_dir, run_id)
+    if store.exists():
+        manifest = store.read_manifest()
+        if manifest.get("config") != config.to_dict() and not resume:
+            raise StoreError(f"run {run_id} already exists with another config; pass --resume {run_id} to continue it "
+                             f"or choose another --run-id")
+        removed = store.discard_incomplete()
+        if removed:
+            log.warning("discarded %d incomplete stage outputs of run %s; they will be recomputed", len(removed), run_id)
+        problems = store.verify()
+        for problem in problems:
+            log.warning("%s; recomputing that stage", problem)
+            stage_dir = Path(problem.split(" ")[0]).parent
+            store.invalidate(int(stage_dir.parent.name[5:]), stage_dir.name)
+        store.update_manifest(status="running", resumed_at=_now())
+    else:
+        if resume:
+            raise StoreError(f"cannot resume {run_id}: no run at {store.run_dir}")
+        store.write_manifest({"run_id": run_id, "created_at": _now(), "status": "running", "seed": config.seed,
+                              "config": config.to_dict(), "versions": _versions()})
+    return store
+
+
+def resume_config(out_dir: str | Path, run_id: str) -> RunConfig:
+    """The config saved in a run's manifest."""
+    return config_from_dict(RunStore(out_dir, run_id).read_manifest()["config"])
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat()
+
+
+def capture_plan(config: RunConfig, scene) -> list[pa.Table]:
+    """The scripted capture of a run as one `viewpoints` table per iteration."""
+    from scanfleet.datasets.simulator import sweep_trajectory
+    from scanfleet.datasets.trajectory import load_trajectory
+
+    cap = config.capture
+    if cap.source == "trajectory":
+        trajectory = load_trajectory(cap.trajectory, n_robots=config.robots)
+    else:
+        trajectory = sweep_trajectory(scene, config.robots, cap, config.robot)
+    if len(trajectory) == 0:
+        raise InputError("the capture has no views")
+    return trajectory.iteration_batches(cap.views_per_iteration, cap.view_budget)
+
+
+def run_reconstruction(config: RunConfig, out_dir: str | Path = "runs", run_id: str | None = None, resume: bool = False,
+                       executor: Executor | None = None, progress: bool = True) -> RunSummary:
+    """Run (or resume) a whole reconstruction: every iteration's stages, then the final mesh and metrics."""
+    from tqdm.auto import tqdm
+
+    from scanfleet.datasets.scenes import load_scene
+    from scanfleet.datasets.simulator import SimulatorSource
+
+    executor = executor or InlineExecutor()
+    start = time.perf_counter()
+    config.validate()
+    scene = load_scene(config.scene, seed=config.seed)
+    store = open_run(config, out_dir, run_id, resume)
+    ctx = RunContext(config, store, scene, SimulatorSource(scene, config.sensor, config.seed))
+    _write_scene_tables(ctx)
+    batches = capture_plan(config, scene)
+    maps = new_maps(ctx)
+    previous_key = ""
+    frame_index = 0
+    for iteration, viewpoints in enumerate(tqdm(batches, desc=f"run {store.run_id}", unit="iter", disable=not progress)):
+        iter_start = len(ctx.timings)
+        ingested = executor.submit("ingest", ingest_stage, ctx, iteration, viewpoints, frame_index).result()
+        fused = executor.submit("update_tsdf", update_tsdf_stage, ctx, iteration, ingested, maps, previous_key).result()
+        previous_key = fused.key
+        frame_index += viewpoints.num_rows
+        store.write_timings(iteration, ctx.timings[iter_start:])
+        store.update_manifest(iterations_done=iteration + 1, views_done=frame_index)
+    if maps.key != previous_key:
+        _restore_maps(ctx, maps, len(batches) - 1)
+    metrics = finalize_run(ctx, maps, frame_index)
+    store.update_manifest(status="complete", finished_at=_now(), metrics=metrics)
+    recomputed = sum(not t["cache_hit"] for t in ctx.timings)
+    summary = RunSummary(store.run_id, store.run_dir, len(batches), frame_index, time.perf_counter() - start,
+                         metrics, recomputed, len(ctx.timings) - recomputed)
+    log.info("run %s: %d iterations, %d views, %.1fs; %d stages computed, %d from the cache", summary.run_id,
+             summary.iterations, summary.views, summary.wall_s, summary.stages_recomputed, summary.stages_cached)
+    return summary
+
+
+def _write_scene_tables(ctx: RunContext) -> None:
+    from scanfleet.store import atomic_write_bytes
+
+    path = ctx.store.run_dir / "scene" / "instances.parquet"
+    if not path.is_file():
+        atomic_write_bytes(path, table_to_parquet_bytes(ctx.scene.instances_table()))
+
+
+def finalize_run(ctx: RunContext, maps: MapState, views: int) -> dict[str, float]:
+    """Extract the TSDF mesh, compute the geometry metrics against the ground truth, draw the maps."""
+    import open3d as o3d
+
+    from scanfleet.metrics import Metric, geometry_metrics, metrics_dict, metrics_table, sample_mesh_points
+    from scanfleet.plots import save_occupancy_topdown
+
+    cfg = ctx.config
+    mesh = maps.tsdf.extract_mesh()
+    vertices, triangles = mesh_to_tables(mesh)
+    ctx.store.write_final_table("mesh_vertices", vertices)
+    ctx.store.write_final_table("mesh_triangles", triangles)
+    ctx.store.final_dir.mkdir(parents=True, exist_ok=True)
+    o3d.io.write_triangle_mesh(str(ctx.store.final_dir / "tsdf_mesh.ply"), mesh)
+    ctx.store.write_final_table("occupancy_cells", maps.occupancy.to_table())
+    rec_points = sample_mesh_points(mesh, cfg.metrics.n_samples, cfg.seed)
+    gt_points = ctx.scene.sample_surface_points(cfg.metrics.n_samples, seed=cfg.seed)
+    metrics = geometry_metrics(rec_points, gt_points, cfg.metrics.recall_threshold)
+    counts = maps.occupancy.counts()
+    metrics += [
+        Metric("views", views, "count", "views captured over all robots"),
+        Metric("tsdf_mesh_triangles", len(mesh.triangles), "count", "triangles of the TSDF mesh"),
+        Metric("occupancy_free_cells", counts["free"], "count", "free cells of the occupancy grid"),
+        Metric("occupancy_occupied_cells", counts["occupied"], "count", "occupied cells of the occupancy grid"),
+    ]
+    table = metrics_table(metrics)
+    ctx.store.write_final_table("metrics", table)
+    save_occupancy_topdown(maps.occupancy, ctx.store.final_dir / "occupancy_topdown.png", camera_height=cfg.robot.camera_height)
+    return metrics_dict(table)

@@ -1,0 +1,60 @@
+import json
+
+import pytest
+
+from scanfleet.config import PRESETS, RunConfig, apply_overrides, build_config, config_from_dict, parse_set_options
+from scanfleet.errors import ConfigError
+
+
+def test_defaults_validate_and_presets_apply():
+    for preset in PRESETS:
+        cfg = build_config(preset)
+        assert cfg.preset == preset
+    assert build_config("smoke").sensor.width == PRESETS["smoke"]["sensor.width"]
+
+
+def test_override_types_are_coerced():
+    cfg = apply_overrides(RunConfig(), {"tsdf.voxel_size": "0.02", "robots": "3", "sensor.depth_noise": "true"})
+    assert cfg.tsdf.voxel_size == 0.02 and cfg.robots == 3 and cfg.sensor.depth_noise is True
+
+
+def test_unknown_key_suggests_nearest():
+    with pytest.raises(ConfigError, match="did you mean 'tsdf.voxel_size'"):
+        apply_overrides(RunConfig(), {"tsdf.voxel_sise": 0.02})
+    with pytest.raises(ConfigError, match="did you mean 'tsdf'"):
+        apply_overrides(RunConfig(), {"tsfd.voxel_size": 0.02})
+
+
+def test_bad_values_are_rejected_with_the_field_named():
+    with pytest.raises(ConfigError, match="tsdf.voxel_size"):
+        apply_overrides(RunConfig(), {"tsdf.voxel_size": "abc"})
+    with pytest.raises(ConfigError, match="tsdf.voxel_size must be"):
+        apply_overrides(RunConfig(), {"tsdf.voxel_size": 5.0})
+    with pytest.raises(ConfigError, match="robots"):
+        apply_overrides(RunConfig(), {"robots": 0})
+    with pytest.raises(ConfigError, match="nan"):
+        apply_overrides(RunConfig(), {"tsdf.voxel_size": "nan"})
+
+
+def test_set_option_parsing():
+    assert parse_set_options(["a.b=1", "c=x=y"]) == {"a.b": "1", "c": "x=y"}
+    with pytest.raises(ConfigError, match="section.key=value"):
+        parse_set_options(["novalue"])
+
+
+def test_unknown_preset():
+    with pytest.raises(ConfigError, match="did you mean 'smoke'"):
+        build_config("smok")
+
+
+def test_round_trip_through_dict_and_file(tmp_path):
+    cfg = build_config("smoke", overrides={"tsdf.voxel_size": 0.04})
+    assert config_from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    path = tmp_path / "cfg.toml"
+    path.write_text('robots = 3\n[tsdf]\nvoxel_size = 0.06\n')
+    from_file = build_config("smoke", str(path))
+    assert from_file.robots == 3 and from_file.tsdf.voxel_size == 0.06
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(ConfigError, match="could not be parsed"):
+        build_config("default", str(bad))
