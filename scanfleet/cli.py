@@ -73,7 +73,7 @@ def scenes(export: Optional[str] = typer.Option(None, "--export", help="write th
             return
         for name in list_scenes():
             scene = load_scene(name, seed=seed)
-            typer.echo(f"{name:10s} {scene.floor_area():6.1f} m^2  {len(scene.rooms):2d} rooms  "
+            typer.echo(f"{name:10s} {scene.floor_area:6.1f} m^2  {len(scene.rooms):2d} rooms  "
                        f"{scene.instances_table().num_rows:3d} instances")
     except ScanfleetError as exc:
         _fail(exc)

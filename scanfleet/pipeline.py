@@ -239,6 +239,7 @@ def run_reconstruction(config: RunConfig, out_dir: str | Path = "runs", run_id: 
                        executor: Executor | None = None, progress: bool = True) -> RunSummary:
     """Run (or resume) a whole reconstruction: every iteration's stages, then the final mesh and metrics."""
     from tqdm.auto import tqdm
+    from tqdm.contrib.logging import logging_redirect_tqdm
 
     from scanfleet.datasets.scenes import load_scene
     from scanfleet.datasets.simulator import SimulatorSource
@@ -254,14 +255,16 @@ def run_reconstruction(config: RunConfig, out_dir: str | Path = "runs", run_id: 
     maps = new_maps(ctx)
     previous_key = ""
     frame_index = 0
-    for iteration, viewpoints in enumerate(tqdm(batches, desc=f"run {store.run_id}", unit="iter", disable=not progress)):
-        iter_start = len(ctx.timings)
-        ingested = executor.submit("ingest", ingest_stage, ctx, iteration, viewpoints, frame_index).result()
-        fused = executor.submit("update_tsdf", update_tsdf_stage, ctx, iteration, ingested, maps, previous_key).result()
-        previous_key = fused.key
-        frame_index += viewpoints.num_rows
-        store.write_timings(iteration, ctx.timings[iter_start:])
-        store.update_manifest(iterations_done=iteration + 1, views_done=frame_index)
+    with logging_redirect_tqdm():
+        for iteration, viewpoints in enumerate(tqdm(batches, desc=f"run {store.run_id}", unit="iter", disable=not progress)):
+            iter_start = len(ctx.timings)
+            ingested = executor.submit("ingest", ingest_stage, ctx, iteration, viewpoints, frame_index).result()
+            fused = executor.submit("update_tsdf", update_tsdf_stage, ctx, iteration, ingested, maps, previous_key).result()
+            previous_key = fused.key
+            frame_index += viewpoints.num_rows
+            store.write_timings(iteration, ctx.timings[iter_start:])
+            store.update_manifest(iterations_done=iteration + 1, views_done=frame_index)
+    store.drop_iterations_from(len(batches))
     if maps.key != previous_key:
         _restore_maps(ctx, maps, len(batches) - 1)
     metrics = finalize_run(ctx, maps, frame_index)

@@ -306,6 +306,12 @@ class RunStore:
                         problems.append(f"{path} does not match its recorded hash")
         return problems
 
+    def drop_iterations_from(self, first: int) -> None:
+        """Remove iteration folders from `first` on (left by an earlier, longer capture of the same run id)."""
+        for iteration in self.iterations():
+            if iteration >= first:
+                shutil.rmtree(self.iteration_dir(iteration), ignore_errors=True)
+
     def invalidate(self, iteration: int, stage: str) -> None:
         """Forget a stage's outputs so that it is recomputed."""
         shutil.rmtree(self.stage_dir(iteration, stage), ignore_errors=True)

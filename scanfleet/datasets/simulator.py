@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 from typing import Protocol
@@ -40,10 +41,10 @@ class SimulatorSource:
         self.renderer = Renderer(scene)
         self.intrinsics = sensor.intrinsics()
         self._code = code_version(renderer_module, type(scene))
-        self._frame_counter = 0
+        self._scene_hash = scene_content_hash(scene)
 
     def identity(self) -> str:
-        return json.dumps({"scene": self.scene.name, "scene_hash": self.scene.content_hash(), "seed": self.seed,
+        return json.dumps({"scene": self.scene.name, "scene_hash": self._scene_hash, "seed": self.seed,
                            "sensor": self.sensor.__dict__, "code": self._code}, sort_keys=True, default=str)
 
     def capture(self, viewpoints: pa.Table, first_frame_index: int = 0) -> list[Frame]:
@@ -54,10 +55,18 @@ class SimulatorSource:
         for i, pose in enumerate(poses):
             view = self.renderer.render(
                 pose, self.intrinsics, min_range=self.sensor.min_range, max_range=self.sensor.max_range,
-                noise=self.sensor.depth_noise, seed=self.seed * 1_000_003 + first_frame_index + i)
+                noise=self.sensor.depth_noise, noise_seed=self.seed * 1_000_003 + first_frame_index + i)
             frames.append(Frame(int(robots[i]), int(times[i]), pose, self.intrinsics, view.rgb, view.depth,
                                 instance=view.instance, frame_index=first_frame_index + i))
         return frames
+
+
+def scene_content_hash(scene) -> str:
+    """SHA-256 of a scene's geometry, labels and colours: what the simulated sensor sees."""
+    h = hashlib.sha256()
+    for array in (scene.vertices, scene.triangles, scene.face_instance, scene.face_albedo):
+        h.update(np.ascontiguousarray(array).tobytes())
+    return h.hexdigest()[:16]
 
 
 def sweep_trajectory(scene, n_robots: int, capture: CaptureConfig, robot: RobotConfig) -> Trajectory:
@@ -69,8 +78,9 @@ def sweep_trajectory(scene, n_robots: int, capture: CaptureConfig, robot: RobotC
     spacing = capture.sweep_spacing
     clearance = robot.footprint_radius + 0.15
     room_stations = []
+    walkable, walk_origin = scene.traversable_map(0.05, clearance)
     for room in scene.rooms:
-        (x0, y0), (x1, y1) = room.min_xy, room.max_xy
+        x0, y0, x1, y1 = room.interior
         nx = max(1, int(np.floor((x1 - x0 - 2 * clearance) / spacing)) + 1)
         ny = max(1, int(np.floor((y1 - y0 - 2 * clearance) / spacing)) + 1)
         xs = np.linspace(x0 + clearance, x1 - clearance, nx) if nx > 1 else np.array([(x0 + x1) / 2])
@@ -81,7 +91,10 @@ def sweep_trajectory(scene, n_robots: int, capture: CaptureConfig, robot: RobotC
             # boustrophedon order so consecutive stations are neighbours
             order = np.lexsort((np.where((np.round((pts[:, 1] - y0) / spacing) % 2) == 0, pts[:, 0], -pts[:, 0]), pts[:, 1]))
             pts = pts[order]
-        free = scene.is_floor_free(pts, clearance) if len(pts) else np.zeros(0, bool)
+        cells = np.floor((pts - walk_origin) / 0.05).astype(int)
+        inside = np.all((cells >= 0) & (cells < np.array(walkable.shape)), axis=1)
+        free = np.zeros(len(pts), bool)
+        free[inside] = walkable[cells[inside, 0], cells[inside, 1]]
         room_stations.append(pts[free])
     room_stations = [s for s in room_stations if len(s)]
     if not room_stations:

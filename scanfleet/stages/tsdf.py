@@ -57,7 +57,8 @@ class TsdfMap:
         """Marching-cubes mesh of the zero level set (legacy Open3D mesh with vertex colours in [0, 1])."""
         if self.grid.hashmap().size() == 0:
             return o3d.geometry.TriangleMesh()
-        return self.grid.extract_triangle_mesh(weight_threshold=self.cfg.weight_threshold).to_legacy()
+        mesh = self.grid.extract_triangle_mesh(weight_threshold=self.cfg.weight_threshold).to_legacy()
+        return canonical_mesh(mesh)
 
     def surface_points(self) -> np.ndarray:
         """(P, 3) float32 points on the zero level set: the marching-cubes vertices (one per voxel-edge crossing)."""
@@ -139,6 +140,23 @@ class TsdfMap:
         for table in tables:
             tsdf_map.apply_table(table)
         return tsdf_map
+
+
+def canonical_mesh(mesh: o3d.geometry.TriangleMesh) -> o3d.geometry.TriangleMesh:
+    """The same mesh with vertices sorted by position and triangles sorted, so that it does not depend on
+    the hash map's block order (a map restored from snapshots then gives the identical mesh)."""
+    v = np.asarray(mesh.vertices)
+    if not len(v):
+        return mesh
+    order = np.lexsort((v[:, 2], v[:, 1], v[:, 0]))
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    tris = rank[np.asarray(mesh.triangles)]
+    tris = tris[np.lexsort((tris[:, 2], tris[:, 1], tris[:, 0]))]
+    out = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v[order]), o3d.utility.Vector3iVector(tris.astype(np.int32)))
+    if mesh.has_vertex_colors():
+        out.vertex_colors = o3d.utility.Vector3dVector(np.asarray(mesh.vertex_colors)[order])
+    return out
 
 
 def update_tsdf(tsdf_map: TsdfMap, frames: list[Frame]) -> TsdfMap:

@@ -1,0 +1,83 @@
+"""Smoke run of the whole flow on the tiny scene, caching, and bad input."""
+
+import json
+
+import pyarrow.parquet as pq
+import pytest
+
+from scanfleet.config import build_config
+from scanfleet.errors import ConfigError, InputError
+from scanfleet.metrics import metrics_dict
+from scanfleet.pipeline import run_reconstruction
+
+
+def _timings(run_dir):
+    rows = []
+    for path in sorted(run_dir.glob("iter_*/timings.parquet")):
+        rows += pq.read_table(path).to_pylist()
+    return rows
+
+
+def test_prefect_flow_smoke_run_writes_every_artifact_and_reruns_from_cache(tmp_path):
+    from scanfleet.flows.reconstruct import reconstruct_flow
+
+    cfg = build_config("smoke")
+    result = reconstruct_flow(cfg.to_dict(), str(tmp_path), None, False, False)
+    run_dir = tmp_path / result["run_id"]
+    manifest = json.loads((run_dir / "manifest.json").read_text())
+    assert manifest["status"] == "complete" and manifest["config"] == cfg.to_dict()
+    assert "open3d-cpu" in manifest["versions"] or "open3d" in manifest["versions"]
+    for stage, artifacts in {"ingest": ["frames", "viewpoints"], "update_tsdf": ["tsdf_voxels", "occupancy_cells"]}.items():
+        for artifact in artifacts:
+            table = pq.read_table(run_dir / "iter_0000" / stage / f"{artifact}.parquet")
+            assert table.num_rows > 0
+    frames = pq.read_table(run_dir / "iter_0000" / "ingest" / "frames.parquet")
+    assert frames.schema.field("depth_png").metadata[b"unit"] == b"mm"
+    for name in ("metrics.parquet", "tsdf_mesh.ply", "occupancy_topdown.png", "mesh_vertices.parquet"):
+        assert (run_dir / "final" / name).is_file()
+    metrics = metrics_dict(pq.read_table(run_dir / "final" / "metrics.parquet"))
+    assert 0 < metrics["recall"] <= 1 and metrics["accuracy_cm"] < 20
+    assert all(not row["cache_hit"] for row in _timings(run_dir))
+
+    again = reconstruct_flow(cfg.to_dict(), str(tmp_path), None, False, False)
+    assert again["stages_recomputed"] == 0 and again["metrics"] == result["metrics"]
+    assert all(row["cache_hit"] for row in _timings(run_dir))
+
+
+def test_changing_one_stage_config_recomputes_only_that_stage(tmp_path):
+    base = build_config("smoke", overrides={"capture.view_budget": 24})
+    first = run_reconstruction(base, tmp_path, progress=False)
+    changed = build_config("smoke", overrides={"capture.view_budget": 24, "tsdf.voxel_size": 0.06})
+    second = run_reconstruction(changed, tmp_path, progress=False)
+    assert second.run_id != first.run_id
+    rows = _timings(second.run_dir)
+    assert {r["stage"] for r in rows if r["cache_hit"]} == {"ingest"}
+    assert {r["stage"] for r in rows if not r["cache_hit"]} == {"update_tsdf"}
+
+
+def test_unknown_scene_is_a_clear_error_and_writes_nothing(tmp_path):
+    with pytest.raises(InputError, match="unknown scene 'atlantis'.*studio"):
+        run_reconstruction(build_config("smoke", overrides={"scene": "atlantis"}), tmp_path, progress=False)
+    assert not list(tmp_path.iterdir())
+
+
+def test_bad_trajectory_fails_before_any_stage_is_done(tmp_path):
+    bad = tmp_path / "traj.csv"
+    bad.write_text("robot,x,y\n0,1,1\n")
+    cfg = build_config("smoke", overrides={"capture.source": "trajectory", "capture.trajectory": str(bad)})
+    with pytest.raises(InputError, match="missing z, yaw, pitch"):
+        run_reconstruction(cfg, tmp_path / "runs", progress=False)
+    assert not list((tmp_path / "runs").glob("*/iter_*/*/_done.json"))
+
+
+def test_empty_mesh_is_a_clear_error(tmp_path):
+    empty = tmp_path / "empty.ply"
+    empty.write_text("ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\nproperty float z\n"
+                     "element face 0\nproperty list uchar int vertex_indices\nend_header\n")
+    with pytest.raises(InputError, match="empty|no triangles"):
+        run_reconstruction(build_config("smoke", overrides={"scene": str(empty)}), tmp_path / "runs", progress=False)
+
+
+def test_missing_trajectory_option_is_a_config_error():
+    with pytest.raises(ConfigError, match="capture.trajectory"):
+        build_config("smoke", overrides={"capture.source": "trajectory"})
