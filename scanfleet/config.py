@@ -145,8 +145,8 @@ class OccupancyConfig:
 
     resolution: float = 0.1
     """Cell edge in metres."""
-    ray_stride: int = 2
-    """Use every ray_stride-th pixel in each direction for the ray updates."""
+    ray_stride: int = 0
+    """Use every ray_stride-th pixel in each direction for the ray updates; 0 = automatic (rays about a cell apart at 5 m)."""
     log_odds_hit: float = 0.85
     """Log-odds added to the cell of a depth return."""
     log_odds_miss: float = -0.4
@@ -162,7 +162,7 @@ class OccupancyConfig:
 
     def validate(self) -> None:
         _require(0.02 <= self.resolution <= 1.0, "occupancy.resolution must be in [0.02, 1.0] m")
-        _require(self.ray_stride >= 1, "occupancy.ray_stride must be at least 1")
+        _require(self.ray_stride >= 0, "occupancy.ray_stride must be 0 (automatic) or a positive stride")
         _require(self.log_odds_hit > 0 > self.log_odds_miss, "occupancy.log_odds_hit must be positive and log_odds_miss negative")
         _require(self.log_odds_min < self.occupied_threshold < self.log_odds_max, "occupancy.occupied_threshold must lie between log_odds_min and log_odds_max")
         _require(self.margin >= 0, "occupancy.margin must be non-negative")

@@ -74,16 +74,18 @@ class OccupancyGrid:
     def integrate(self, frame: Frame) -> None:
         """Carve free cells along each (strided) ray of the frame and mark its returns occupied."""
         cfg = self.cfg
-        stride = cfg.ray_stride
+        stride = cfg.ray_stride or auto_ray_stride(frame.intrinsics.fx, self.resolution)
         origin = frame.pose[:3, 3]
         hits, _ = backproject(frame.depth, frame.intrinsics, frame.pose, stride)
         if not len(hits):
             log.warning("frame %d of robot %d has no valid depth; the occupancy grid is unchanged", frame.frame_index, frame.robot)
             return
-        hit_cells = self.world_to_cell(hits)
-        miss_cells = self._ray_cells(origin, hits)
-        hit_flat = self._flat_unique(hit_cells)
-        miss_flat = np.setdiff1d(self._flat_unique(miss_cells), hit_flat, assume_unique=True)
+        hit_flat = self._flat_unique(self.world_to_cell(hits))
+        # a scratch mask over the grid instead of np.unique: linear in the samples, no sort
+        scratch = np.zeros(self.log_odds.size, bool)
+        scratch[self._flat_inside(self._ray_cells(origin, hits))] = True
+        scratch[hit_flat] = False
+        miss_flat = np.flatnonzero(scratch)
         lo = self.log_odds.reshape(-1)
         obs = self.observed.reshape(-1)
         lo[miss_flat] = np.maximum(lo[miss_flat] + cfg.log_odds_miss, cfg.log_odds_min)
@@ -102,25 +104,29 @@ class OccupancyGrid:
     def _ray_cells(self, origin: np.ndarray, ends: np.ndarray) -> np.ndarray:
         """Cells passed by rays origin -> end, sampled every half cell, stopping one half cell before a return."""
         step = 0.5 * self.resolution
-        vec = ends - origin
+        vec = (ends - origin).astype(np.float32)
         length = np.linalg.norm(vec, axis=1)
         stop = length - step  # leave the hit cell to the hit update
         n_max = int(np.ceil(max(stop.max(initial=0.0), 0.0) / step)) + 1
+        # in cell units relative to the grid origin, so a sample's cell is a floor
+        start_cells = ((origin - self.origin) / self.resolution).astype(np.float32)
+        unit = vec / np.maximum(length, 1e-9)[:, None] / np.float32(self.resolution)
         cells = []
-        # march in chunks of steps so memory stays bounded (rays x steps)
-        unit = vec / np.maximum(length, 1e-9)[:, None]
-        for start in range(0, n_max, 64):
-            t = np.arange(start, min(start + 64, n_max)) * step
+        for first in range(0, n_max, 32):  # chunks of steps keep memory bounded (rays x steps)
+            t = (np.arange(first, min(first + 32, n_max)) * step).astype(np.float32)
             valid = t[None, :] < stop[:, None]
             if not valid.any():
                 break
-            pts = origin + unit[:, None, :] * t[None, :, None]
-            cells.append(self.world_to_cell(pts[valid]))
-        return np.concatenate(cells) if cells else np.zeros((0, 3), np.int64)
+            ray, k = np.nonzero(valid)
+            cells.append(np.floor(start_cells + unit[ray] * t[k, None]).astype(np.int32))
+        return np.concatenate(cells) if cells else np.zeros((0, 3), np.int32)
+
+    def _flat_inside(self, cells: np.ndarray) -> np.ndarray:
+        cells = cells[self.inside(cells)]
+        return np.ravel_multi_index(cells.T, self.shape) if len(cells) else np.zeros(0, np.int64)
 
     def _flat_unique(self, cells: np.ndarray) -> np.ndarray:
-        cells = cells[self.inside(cells)]
-        return np.unique(np.ravel_multi_index(cells.T, self.shape)) if len(cells) else np.zeros(0, np.int64)
+        return np.unique(self._flat_inside(cells))
 
     # -- snapshots ------------------------------------------------------------------------------
 
@@ -155,6 +161,11 @@ class OccupancyGrid:
             grid.log_odds.reshape(-1)[flat] = table["log_odds"].to_numpy()
             grid.observed.reshape(-1)[flat] = True
         return grid
+
+
+def auto_ray_stride(fx: float, resolution: float, max_range: float = 5.0) -> int:
+    """Pixel stride at which neighbouring rays are about one cell apart at max range (at least 1)."""
+    return max(1, int(fx * resolution / max_range))
 
 
 def update_occupancy(grid: OccupancyGrid, frames: list[Frame]) -> OccupancyGrid:
