@@ -16,7 +16,7 @@ from scanfleet.stages.occupancy import FREE, OCCUPIED, OccupancyGrid  # noqa: E4
 def occupancy_topdown(grid: OccupancyGrid, z_min: float, z_max: float) -> np.ndarray:
     """(ny, nx) int8 top-down view of the band z_min..z_max: occupied if any cell is, else free if any is, else unknown."""
     states = grid.states()
-    k0 = int(np.clip(np.floor((z_min - grid.origin[2]) / grid.resolution), 0, grid.shape[2] - 1))
+    k0 = int(np.clip(np.floor((z_min - grid.origin[2]) / grid.resolution + 1e-6), 0, grid.shape[2] - 1))
     k1 = int(np.clip(np.ceil((z_max - grid.origin[2]) / grid.resolution), k0 + 1, grid.shape[2]))
     band = states[:, :, k0:k1]
     top = np.zeros(grid.shape[:2], np.int8)
