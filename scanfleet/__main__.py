@@ -1,0 +1,5 @@
+"""`python -m scanfleet` runs the CLI."""
+
+from scanfleet.cli import app
+
+app()
