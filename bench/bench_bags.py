@@ -62,7 +62,7 @@ def main() -> None:
     parser.add_argument("--json", type=Path, default=None, help="also write the results as JSON here")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    logging.getLogger("scanfleet").setLevel(logging.WARNING)
+    logging.getLogger("scanfleet").setLevel(logging.ERROR)  # the distorted case warns once per read
 
     frames = synthetic_frames(args.frames, args.width, args.height)
     cases = [
