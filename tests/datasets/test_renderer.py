@@ -195,3 +195,18 @@ def test_custom_intrinsics_principal_point(room_renderer):
     np.testing.assert_allclose(view.depth, 1.0, atol=1e-4)
     pts, _ = backproject(view.depth, intr, view.pose_c2w)
     np.testing.assert_allclose(pts[:, 1], 0.0, atol=1e-4)
+
+
+def test_building_is_closed_after_hidden_faces_are_dropped(apartment_renderer):
+    # rays from free space in every direction always hit a surface, and almost always its front
+    scene = apartment_renderer.scene
+    origin, shape = scene.grid_for(0.1)
+    cells = np.argwhere(scene.free_space_mask(origin, 0.1, shape))
+    rng = np.random.default_rng(0)
+    pts = origin + (cells[rng.integers(len(cells), size=4000)] + 0.5) * 0.1
+    pts = np.repeat(pts, 25, axis=0)
+    dirs = rng.normal(size=pts.shape)
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    hit = apartment_renderer.cast(np.concatenate([pts, dirs], axis=1))
+    assert np.isfinite(hit["t_hit"]).all()
+    assert ((hit["primitive_normals"] * dirs).sum(axis=1) > 0).mean() < 0.005

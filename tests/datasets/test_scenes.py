@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import filecmp
+import json
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -193,7 +195,8 @@ def test_mesh_round_trip(tmp_path, studio):
     np.testing.assert_array_equal(loaded.face_instance, studio.face_instance)
     assert loaded.instances_table().select(["instance_id", "category", "class_id", "n_faces"]).equals(
         studio.instances_table().select(["instance_id", "category", "class_id", "n_faces"]))
-    assert loaded.floor_area == pytest.approx(studio.floor_area, rel=0.02)  # floor faces include door sills
+    floor_ids = [i.instance_id for i in studio.instances if i.category == "floor"]
+    assert loaded.floor_area == pytest.approx(studio.face_areas[np.isin(studio.face_instance, floor_ids)].sum())
     # per-vertex colours survive (the face colour is the mean of its vertices)
     err = np.abs(loaded.face_albedo.astype(int) - studio.face_albedo.astype(int)).mean()
     assert err < 12
@@ -241,3 +244,44 @@ def test_mesh_errors(tmp_path):
     (tmp_path / "mesh.xyz").write_text("0 0 0\n")
     with pytest.raises(InputError, match="unsupported"):
         MeshScene.from_file(tmp_path / "mesh.xyz")
+
+
+def _write_glb(path: Path, vertices, triangles) -> None:
+    """A minimal binary glTF 2.0 file with one triangle mesh (Open3D 0.20's own GLB writer emits unreadable files)."""
+    v, t = np.asarray(vertices, np.float32), np.asarray(triangles, np.uint32)
+    vb, tb = v.tobytes(), t.tobytes()
+    gltf = {"asset": {"version": "2.0"}, "scene": 0, "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0}],
+            "meshes": [{"primitives": [{"attributes": {"POSITION": 0}, "indices": 1, "mode": 4}]}],
+            "buffers": [{"byteLength": len(vb) + len(tb)}],
+            "bufferViews": [{"buffer": 0, "byteOffset": 0, "byteLength": len(vb), "target": 34962},
+                            {"buffer": 0, "byteOffset": len(vb), "byteLength": len(tb), "target": 34963}],
+            "accessors": [{"bufferView": 0, "componentType": 5126, "count": len(v), "type": "VEC3",
+                           "min": v.min(0).tolist(), "max": v.max(0).tolist()},
+                          {"bufferView": 1, "componentType": 5125, "count": t.size, "type": "SCALAR"}]}
+    js = json.dumps(gltf).encode()
+    js += b" " * (-len(js) % 4)
+    binary = vb + tb + b"\0" * (-(len(vb) + len(tb)) % 4)
+    with open(path, "wb") as f:
+        f.write(struct.pack("<III", 0x46546C67, 2, 12 + 8 + len(js) + 8 + len(binary)))
+        f.write(struct.pack("<II", len(js), 0x4E4F534A) + js)
+        f.write(struct.pack("<II", len(binary), 0x004E4942) + binary)
+
+
+def test_glb_and_obj_meshes(tmp_path):
+    import open3d as o3d
+
+    room = box_room(3.0, 2.0, texel_size=1.0)
+    _write_glb(tmp_path / "room.glb", room.vertices, room.triangles)
+    room.export_face_labels(tmp_path / "room.labels.parquet")  # picked up as the side file
+    glb = load_scene(tmp_path / "room.glb")
+    # same faces in the same order (the reader may renumber vertices)
+    np.testing.assert_array_equal(glb.vertices[glb.triangles], room.vertices[room.triangles])
+    np.testing.assert_array_equal(glb.face_instance, room.face_instance)
+    assert glb.face_colors is None and glb.face_albedo.shape == (room.n_faces, 3)  # a plaster pattern stands in
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(room.vertices.astype(float)),
+                                     o3d.utility.Vector3iVector(room.triangles))
+    o3d.io.write_triangle_mesh(str(tmp_path / "plain.obj"), mesh)
+    obj = load_scene(tmp_path / "plain.obj")
+    assert obj.n_faces == room.n_faces and obj.instances == []  # no side file: no instances
+    assert (obj.face_instance == 0).all()
+    np.testing.assert_allclose(obj.face_areas.sum(), room.face_areas.sum(), rtol=1e-6)
