@@ -90,20 +90,14 @@ def run(scene: Optional[str] = SceneOpt, robots: Optional[int] = RobotsOpt, pres
     """Run the reconstruction flow on a scene and print a summary."""
     _setup_logging(verbose)
     try:
-        from scanfleet.pipeline import resume_config, run_reconstruction
+        from scanfleet.pipeline import resume_config
 
         if resume:
             cfg = resume_config(out, resume)
             run_id = resume
         else:
             cfg = build_run_config(scene, robots, preset, seed, set_, config, trajectory)
-        if no_prefect:
-            summary = run_reconstruction(cfg, out, run_id, resume=bool(resume))
-            result = {**summary.__dict__, "run_dir": str(summary.run_dir)}
-        else:
-            from scanfleet.flows.reconstruct import reconstruct_flow
-
-            result = reconstruct_flow(cfg.to_dict(), str(out), run_id, bool(resume))
+        result = _run(cfg, out, run_id, bool(resume), no_prefect)
     except ScanfleetError as exc:
         _fail(exc)
     _print_summary(result)
@@ -118,9 +112,96 @@ def _print_summary(result: dict) -> None:
 
 
 @app.command()
+def replay(paths: List[Path] = typer.Argument(..., help="ROS1 .bag files or ROS2 bag folders (several: one robot each)"),
+           robots_from_namespaces: bool = typer.Option(False, "--robots-from-namespaces", help="robots from /tb0/, /tb1/ ... namespaces"),
+           frames_per_iteration: int = typer.Option(40, "--frames-per-iteration", help="frames over all robots per iteration (0: by time)"),
+           iteration_seconds: float = typer.Option(0.0, "--iteration-seconds", help="seconds of recording per iteration"),
+           estimate_starts: bool = typer.Option(False, "--estimate-start-transforms", help="place robots by ICP of their first depth frames"),
+           scene: Optional[str] = typer.Option("", "--scene", help="ground truth to measure against (for simulated recordings)"),
+           preset: str = PresetOpt, out: Path = OutOpt, seed: Optional[int] = SeedOpt, set_: Optional[List[str]] = SetOpt,
+           config: Optional[Path] = ConfigOpt, run_id: Optional[str] = typer.Option(None, "--run-id"),
+           no_prefect: bool = typer.Option(False, "--no-prefect"), verbose: bool = typer.Option(False, "--verbose", "-v")) -> None:
+    """Replay recorded robots through the iteration DAG (maps and every artifact as in simulation)."""
+    _setup_logging(verbose)
+    try:
+        for path in paths:
+            if not path.exists():
+                raise ScanfleetError(f"recording {path} does not exist")
+        overrides = {"capture.source": "replay", "replay.paths": ",".join(str(p.resolve()) for p in paths),
+                     "replay.robots_from_namespaces": robots_from_namespaces, "replay.frames_per_iteration": frames_per_iteration,
+                     "replay.iteration_seconds": iteration_seconds, "replay.estimate_start_transforms": estimate_starts,
+                     "scene": scene or ""}
+        cfg = build_run_config(None, None, preset, seed, set_, config)
+        from scanfleet.config import apply_overrides
+
+        cfg = apply_overrides(cfg, overrides)
+        run_id = run_id or f"replay-{paths[0].stem}-{__import__('scanfleet.pipeline', fromlist=['x']).default_run_id(cfg).split('-')[-1]}"
+        result = _run(cfg, out, run_id, False, no_prefect)
+    except ScanfleetError as exc:
+        _fail(exc)
+    _print_summary(result)
+
+
+def _run(cfg, out: Path, run_id: str | None, resume: bool, no_prefect: bool) -> dict:
+    from scanfleet.pipeline import run_reconstruction
+
+    if no_prefect:
+        summary = run_reconstruction(cfg, out, run_id, resume=resume)
+        return {**summary.__dict__, "run_dir": str(summary.run_dir)}
+    from scanfleet.flows.reconstruct import reconstruct_flow
+
+    return reconstruct_flow(cfg.to_dict(), str(out), run_id, resume)
+
+
+@app.command()
+def record(dest: Path = typer.Argument(..., help="bag to write: a .bag file (ROS1) or a folder (ROS2)"),
+           run_id: Optional[str] = typer.Option(None, "--run", help="record the frames of this finished run (else render the capture the options describe)"),
+           fmt: str = typer.Option("ros1", "--format", help="ros1 | ros2-sqlite3 | ros2-mcap"),
+           color_encoding: str = typer.Option("bgra8", "--color-encoding", help="bgra8 | rgb8 | bgr8 | png | jpeg"),
+           depth_encoding: str = typer.Option("16UC1", "--depth-encoding", help="16UC1 (mm) | 32FC1 (m)"),
+           scene: Optional[str] = SceneOpt, robots: Optional[int] = RobotsOpt, preset: str = PresetOpt, out: Path = OutOpt,
+           seed: Optional[int] = SeedOpt, set_: Optional[List[str]] = SetOpt, config: Optional[Path] = ConfigOpt) -> None:
+    """Write simulated frames as a ROS bag with the Azure Kinect + T265 topics that `replay` reads."""
+    _setup_logging(False)
+    try:
+        from scanfleet.datasets.bag_writer import write_bag
+
+        if run_id:
+            from scanfleet.frames import table_to_frames
+            from scanfleet.store import RunStore
+
+            store = RunStore(out, run_id)
+            store.read_manifest()
+            frames = []
+            for it in store.iterations():
+                ingested = store.outputs(it, "ingest")
+                if ingested is not None:
+                    frames += table_to_frames(ingested.table("frames"))
+        else:
+            from scanfleet.pipeline import scripted_capture
+
+            capture = scripted_capture(build_run_config(scene, robots, preset, seed, set_, config))
+            frames, index = [], 0
+            for it in range(len(capture.batches)):
+                batch = capture.frames(it, capture.views(it), index)
+                index += len(batch)
+                frames += batch
+        if not frames:
+            raise ScanfleetError("no frames to record")
+        path = write_bag(frames, dest, fmt, color_encoding=color_encoding, depth_encoding=depth_encoding)
+        robots_seen = sorted({f.robot for f in frames})
+        typer.echo(f"wrote {len(frames)} frames of robots {robots_seen} to {path}"
+                   + (" (replay with --robots-from-namespaces)" if len(robots_seen) > 1 else ""))
+    except ScanfleetError as exc:
+        _fail(exc)
+
+
+@app.command()
 def export(run_id: str = typer.Argument(..., help="run id (folder name under --out)"), out: Path = OutOpt,
-           to: Optional[Path] = typer.Option(None, "--to", help="destination folder (default: RUN/export)")) -> None:
-    """Write a finished run's TSDF mesh as PLY."""
+           to: Optional[Path] = typer.Option(None, "--to", help="destination folder (default: RUN/export)"),
+           colmap: bool = typer.Option(False, "--colmap", help="also a COLMAP model (cameras, images, TSDF points)"),
+           nerfstudio: bool = typer.Option(False, "--nerfstudio", help="also a nerfstudio transforms.json with the images")) -> None:
+    """Write a finished run's TSDF mesh as PLY (and COLMAP / nerfstudio exports of its frames)."""
     _setup_logging(False)
     try:
         import open3d as o3d
@@ -138,6 +219,25 @@ def export(run_id: str = typer.Argument(..., help="run id (folder name under --o
         dest.mkdir(parents=True, exist_ok=True)
         o3d.io.write_triangle_mesh(str(dest / "tsdf_mesh.ply"), mesh)
         typer.echo(f"wrote {dest / 'tsdf_mesh.ply'} ({len(mesh.vertices)} vertices, {len(mesh.triangles)} triangles)")
+        if colmap or nerfstudio:
+            import numpy as np
+
+            from scanfleet.datasets.colmap_io import export_colmap, export_nerfstudio
+            from scanfleet.frames import table_to_frames
+
+            frames = []
+            for it in store.iterations():
+                ingested = store.outputs(it, "ingest")
+                if ingested is not None:
+                    frames += table_to_frames(ingested.table("frames"))
+            points = np.asarray(mesh.vertices)
+            colors = (np.asarray(mesh.vertex_colors) * 255).round().astype(np.uint8) if mesh.has_vertex_colors() else None
+            if colmap:
+                export_colmap(frames, dest / "colmap", points=points, colors=colors)
+                typer.echo(f"wrote a COLMAP model of {len(frames)} images to {dest / 'colmap'}")
+            if nerfstudio:
+                export_nerfstudio(frames, dest / "nerfstudio", points=points, colors=colors)
+                typer.echo(f"wrote {dest / 'nerfstudio' / 'transforms.json'}")
     except ScanfleetError as exc:
         _fail(exc)
 

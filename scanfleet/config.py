@@ -81,7 +81,8 @@ class CaptureConfig:
     """Where frames come from and how they are grouped into iterations."""
 
     source: str = "sweep"
-    """'sweep' (a scripted sweep the simulator makes from the scene's rooms) or 'trajectory' (a pose file)."""
+    """'sweep' (a scripted sweep the simulator makes from the scene's rooms), 'trajectory' (a pose file)
+    or 'replay' (recorded frames, see the replay section)."""
     trajectory: str = ""
     """Path of a Parquet or CSV trajectory (robot, x, y, z, yaw, pitch or a pose per row); used when source='trajectory'."""
     views_per_iteration: int = 10
@@ -94,12 +95,53 @@ class CaptureConfig:
     """Views per sweep station, spread evenly in yaw."""
 
     def validate(self) -> None:
-        _require(self.source in ("sweep", "trajectory"), f"capture.source must be 'sweep' or 'trajectory', not {self.source!r}")
+        _require(self.source in ("sweep", "trajectory", "replay"), f"capture.source must be 'sweep', 'trajectory' or 'replay', not {self.source!r}")
         _require(self.source != "trajectory" or bool(self.trajectory), "capture.source='trajectory' needs capture.trajectory=FILE (or --trajectory FILE)")
         _require(self.views_per_iteration >= 1, "capture.views_per_iteration must be at least 1")
         _require(self.view_budget >= 1, "capture.view_budget must be at least 1")
         _require(self.sweep_spacing > 0.05, "capture.sweep_spacing must be above 0.05 m")
         _require(self.sweep_yaw_steps >= 1, "capture.sweep_yaw_steps must be at least 1")
+
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    """Replaying recorded robots (ROS1 .bag, ROS2 sqlite3/mcap folders) through the same iteration DAG."""
+
+    paths: tuple[str, ...] = ()
+    """Bag files or ROS2 bag folders; several paths are one robot each (robot id = position)."""
+    robots_from_namespaces: bool = False
+    """Find robots from topic namespaces (/tb0/..., /tb1/...) instead of one robot per path."""
+    frames_per_iteration: int = 40
+    """Frames over all robots grouped into one iteration, in time order (0: group by iteration_seconds)."""
+    iteration_seconds: float = 0.0
+    """Group frames into iterations of this many seconds of recording (used when frames_per_iteration is 0)."""
+    estimate_start_transforms: bool = False
+    """Place each robot in the common world frame by ICP of its first depth frames against the first robot's."""
+    color_depth_tolerance_s: float = 0.010
+    """Colour and depth stamps closer than this (s) form one frame."""
+    pose_tolerance_s: float = 0.050
+    """A frame needs odometry within this many seconds (poses are slerped between samples)."""
+    t265_to_camera: tuple[float, ...] = (0.0, 0.0, 0.0, 0.5, -0.5, 0.5, -0.5)
+    """Extrinsic T265 pose frame <- colour camera as tx, ty, tz, qw, qx, qy, qz; the default is the
+    ROS-body-to-optical axis change with zero offset: measure your mount."""
+    undistort: bool = True
+    """Undistort colour and depth on ingest when camera_info carries distortion."""
+
+    def validate(self) -> None:
+        _require(self.frames_per_iteration >= 0, "replay.frames_per_iteration must be >= 0")
+        _require(self.frames_per_iteration > 0 or self.iteration_seconds > 0,
+                 "replay needs frames_per_iteration > 0 or iteration_seconds > 0")
+        _require(self.color_depth_tolerance_s > 0 and self.pose_tolerance_s > 0, "replay tolerances must be positive")
+        _require(len(self.t265_to_camera) == 7, "replay.t265_to_camera needs 7 numbers: tx,ty,tz,qw,qx,qy,qz")
+
+    def bag_config(self):
+        """The bag reader's settings."""
+        from scanfleet.datasets.bag_config import BagConfig, Extrinsic
+
+        t = self.t265_to_camera
+        return BagConfig(robots_from_namespaces=self.robots_from_namespaces, t265_to_camera=Extrinsic(tuple(t[:3]), tuple(t[3:])),
+                         color_depth_tolerance_s=self.color_depth_tolerance_s, pose_tolerance_s=self.pose_tolerance_s,
+                         undistort=self.undistort)
 
 
 @dataclass(frozen=True)
@@ -187,7 +229,8 @@ class RunConfig:
     """The whole configuration of one run."""
 
     scene: str = "apartment"
-    """A built-in scene name (see `scanfleet scenes`) or a path to a mesh (PLY/OBJ/GLB)."""
+    """A built-in scene name (see `scanfleet scenes`) or a path to a mesh (PLY/OBJ/GLB); for a replay, the
+    ground truth to measure against, or '' for none."""
     robots: int = 4
     """Number of robots."""
     seed: int = 0
@@ -197,6 +240,7 @@ class RunConfig:
     sensor: SensorConfig = field(default_factory=SensorConfig)
     robot: RobotConfig = field(default_factory=RobotConfig)
     capture: CaptureConfig = field(default_factory=CaptureConfig)
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
     ingest: IngestConfig = field(default_factory=IngestConfig)
     tsdf: TsdfConfig = field(default_factory=TsdfConfig)
     occupancy: OccupancyConfig = field(default_factory=OccupancyConfig)
@@ -204,7 +248,7 @@ class RunConfig:
 
     def validate(self) -> "RunConfig":
         """Check every section; raise ConfigError naming the problem. Returns self."""
-        _require(bool(self.scene), "scene must be a scene name or a mesh path")
+        _require(bool(self.scene) or self.capture.source == "replay", "scene must be a scene name or a mesh path")
         _require(1 <= self.robots <= 64, f"robots must be between 1 and 64, not {self.robots}")
         _require(self.preset in PRESETS, f"preset must be one of {sorted(PRESETS)}, not {self.preset!r}")
         for f in fields(self):

@@ -87,13 +87,16 @@ class MapState:
 
 @dataclass
 class RunContext:
-    """Everything a run's stages share: config, store, scene, frame source."""
+    """Everything a run's stages share: config, store, capture (frame source, bounds, ground-truth scene or None)."""
 
     config: RunConfig
     store: RunStore
-    scene: Any
-    source: Any
+    capture: Any
     timings: list[dict[str, Any]] = field(default_factory=list)
+
+    @property
+    def scene(self):
+        return self.capture.scene
 
 
 @dataclass
@@ -115,11 +118,11 @@ class RunSummary:
 
 def ingest_stage(ctx: RunContext, iteration: int, viewpoints: pa.Table, first_frame_index: int) -> StageOutputs:
     """Render (or read) the requested views and store them as the frames table."""
-    inputs = {"viewpoints": sha256_bytes(table_to_parquet_bytes(viewpoints)), "source": ctx.source.identity(),
+    inputs = {"viewpoints": sha256_bytes(table_to_parquet_bytes(viewpoints)), "source": ctx.capture.identity(),
               "first_frame_index": str(first_frame_index)}
 
     def compute():
-        table = ingest(ctx.source.capture(viewpoints, first_frame_index), ctx.config.ingest)
+        table = ingest(ctx.capture.frames(iteration, viewpoints, first_frame_index), ctx.config.ingest)
         # downstream stages read the stored (PNG, millimetre) frames, so a resumed run sees the same data
         return {"viewpoints": viewpoints, "frames": table}, table_to_frames(table)
 
@@ -158,8 +161,8 @@ def _timed(ctx: RunContext, iteration: int, stage: str, fn: Callable[[], StageOu
 
 
 def new_maps(ctx: RunContext) -> MapState:
-    """Empty maps sized from the scene bounds."""
-    lo, hi = ctx.scene.bounds
+    """Empty maps sized from the capture's bounds (the scene's box, or the recording's extent)."""
+    lo, hi = ctx.capture.bounds
     return MapState(TsdfMap(ctx.config.tsdf), OccupancyGrid.for_bounds(lo, hi, ctx.config.occupancy))
 
 
@@ -220,43 +223,64 @@ def _now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat()
 
 
-def capture_plan(config: RunConfig, scene) -> list[pa.Table]:
-    """The scripted capture of a run as one `viewpoints` table per iteration."""
-    from scanfleet.datasets.simulator import sweep_trajectory
+def scripted_capture(config: RunConfig):
+    """The simulator capture of a run: a sweep of the scene's rooms or a trajectory file, batched per iteration."""
+    from scanfleet.captures import ScriptedCapture
+    from scanfleet.datasets.scenes import load_scene
+    from scanfleet.datasets.simulator import SimulatorSource, sweep_trajectory
     from scanfleet.datasets.trajectory import load_trajectory
 
     cap = config.capture
-    if cap.source == "trajectory":
-        trajectory = load_trajectory(cap.trajectory, n_robots=config.robots)
-    else:
+    trajectory = load_trajectory(cap.trajectory, n_robots=config.robots) if cap.source == "trajectory" else None
+    scene = load_scene(config.scene, seed=config.seed)
+    if trajectory is None:
         trajectory = sweep_trajectory(scene, config.robots, cap, config.robot)
     if len(trajectory) == 0:
         raise InputError("the capture has no views")
-    return trajectory.iteration_batches(cap.views_per_iteration, cap.view_budget)
+    batches = trajectory.iteration_batches(cap.views_per_iteration, cap.view_budget)
+    return ScriptedCapture(SimulatorSource(scene, config.sensor, config.seed), batches, scene.bounds, scene)
+
+
+def build_capture(config: RunConfig):
+    """The capture a config describes: the simulator (sweep or trajectory) or a replay of recordings."""
+    if config.capture.source != "replay":
+        return scripted_capture(config)
+    from scanfleet.captures import bag_replay_capture
+    from scanfleet.datasets.scenes import load_scene
+
+    rp = config.replay
+    if not rp.paths:
+        raise InputError("capture.source='replay' needs replay.paths (scanfleet replay PATH ...)")
+    scene = load_scene(config.scene, seed=config.seed) if config.scene else None
+    capture, _, _ = bag_replay_capture(list(rp.paths), rp.frames_per_iteration or None, rp.iteration_seconds or None,
+                                       rp.robots_from_namespaces, scene, rp.bag_config(), rp.estimate_start_transforms)
+    return capture
 
 
 def run_reconstruction(config: RunConfig, out_dir: str | Path = "runs", run_id: str | None = None, resume: bool = False,
-                       executor: Executor | None = None, progress: bool = True) -> RunSummary:
-    """Run (or resume) a whole reconstruction: every iteration's stages, then the final mesh and metrics."""
+                       executor: Executor | None = None, progress: bool = True, capture=None) -> RunSummary:
+    """Run (or resume) a whole reconstruction: every iteration's stages, then the final mesh and metrics.
+
+    `capture` defaults to the simulator capture the config describes; a replay passes its own.
+    """
     from tqdm.auto import tqdm
     from tqdm.contrib.logging import logging_redirect_tqdm
-
-    from scanfleet.datasets.scenes import load_scene
-    from scanfleet.datasets.simulator import SimulatorSource
 
     executor = executor or InlineExecutor()
     start = time.perf_counter()
     config.validate()
-    scene = load_scene(config.scene, seed=config.seed)
+    capture = capture or build_capture(config)
     store = open_run(config, out_dir, run_id, resume)
-    ctx = RunContext(config, store, scene, SimulatorSource(scene, config.sensor, config.seed))
-    _write_scene_tables(ctx)
-    batches = capture_plan(config, scene)
+    ctx = RunContext(config, store, capture)
+    if ctx.scene is not None:
+        _write_scene_tables(ctx)
     maps = new_maps(ctx)
     previous_key = ""
     frame_index = 0
+    iteration = 0
+    bar = tqdm(desc=f"run {store.run_id}", unit="iter", disable=not progress)
     with logging_redirect_tqdm():
-        for iteration, viewpoints in enumerate(tqdm(batches, desc=f"run {store.run_id}", unit="iter", disable=not progress)):
+        while (viewpoints := capture.views(iteration)) is not None and viewpoints.num_rows:
             iter_start = len(ctx.timings)
             ingested = executor.submit("ingest", ingest_stage, ctx, iteration, viewpoints, frame_index).result()
             fused = executor.submit("update_tsdf", update_tsdf_stage, ctx, iteration, ingested, maps, previous_key).result()
@@ -264,13 +288,16 @@ def run_reconstruction(config: RunConfig, out_dir: str | Path = "runs", run_id: 
             frame_index += viewpoints.num_rows
             store.write_timings(iteration, ctx.timings[iter_start:])
             store.update_manifest(iterations_done=iteration + 1, views_done=frame_index)
-    store.drop_iterations_from(len(batches))
+            iteration += 1
+            bar.update(1)
+    bar.close()
+    store.drop_iterations_from(iteration)
     if maps.key != previous_key:
-        _restore_maps(ctx, maps, len(batches) - 1)
+        _restore_maps(ctx, maps, iteration - 1)
     metrics = finalize_run(ctx, maps, frame_index)
     store.update_manifest(status="complete", finished_at=_now(), metrics=metrics)
     recomputed = sum(not t["cache_hit"] for t in ctx.timings)
-    summary = RunSummary(store.run_id, store.run_dir, len(batches), frame_index, time.perf_counter() - start,
+    summary = RunSummary(store.run_id, store.run_dir, iteration, frame_index, time.perf_counter() - start,
                          metrics, recomputed, len(ctx.timings) - recomputed)
     log.info("run %s: %d iterations, %d views, %.1fs; %d stages computed, %d from the cache", summary.run_id,
              summary.iterations, summary.views, summary.wall_s, summary.stages_recomputed, summary.stages_cached)
@@ -300,9 +327,11 @@ def finalize_run(ctx: RunContext, maps: MapState, views: int) -> dict[str, float
     ctx.store.final_dir.mkdir(parents=True, exist_ok=True)
     o3d.io.write_triangle_mesh(str(ctx.store.final_dir / "tsdf_mesh.ply"), mesh)
     ctx.store.write_final_table("occupancy_cells", maps.occupancy.to_table())
-    rec_points = sample_mesh_points(mesh, cfg.metrics.n_samples, cfg.seed)
-    gt_points = ctx.scene.sample_surface_points(cfg.metrics.n_samples, seed=cfg.seed)
-    metrics = geometry_metrics(rec_points, gt_points, cfg.metrics.recall_threshold)
+    metrics = []
+    if ctx.scene is not None:  # a replay without a ground-truth scene has no geometry metrics
+        rec_points = sample_mesh_points(mesh, cfg.metrics.n_samples, cfg.seed)
+        gt_points = ctx.scene.sample_surface_points(cfg.metrics.n_samples, seed=cfg.seed)
+        metrics += geometry_metrics(rec_points, gt_points, cfg.metrics.recall_threshold)
     counts = maps.occupancy.counts()
     metrics += [
         Metric("views", views, "count", "views captured over all robots"),
