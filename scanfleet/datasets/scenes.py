@@ -359,19 +359,34 @@ def _hidden_faces(vertices: np.ndarray, triangles: np.ndarray, boxes: np.ndarray
     hidden = np.zeros(len(tri), dtype=bool)
     for k in range(3):  # outside the building: all samples beyond the same face of the interior box
         hidden |= (samples[:, :, k] < interior[0][k]).all(axis=1) | (samples[:, :, k] > interior[1][k]).all(axis=1)
-    order = np.argsort(centroid[:, 0], kind="stable")
-    xs = centroid[order, 0]
-    eps = 1e-6
+    # bucket the offset centroids (inside any solid that hides the face) in 0.5 m cells
+    eps, cell = 1e-6, 0.5
+    probe = samples[:, 3]
+    grid_lo = probe.min(axis=0) if len(probe) else np.zeros(3)
+    key3 = np.floor((probe - grid_lo) / cell).astype(np.int64)
+    dims = key3.max(axis=0) + 1 if len(probe) else np.ones(3, dtype=np.int64)
+    key = (key3[:, 0] * dims[1] + key3[:, 1]) * dims[2] + key3[:, 2]
+    order = np.argsort(key, kind="stable")
+    sorted_key = key[order]
+
+    def candidates(lo, hi) -> np.ndarray:
+        """Faces whose offset centroid lies in a cell that the box [lo, hi] touches."""
+        i0 = np.clip(np.floor((np.asarray(lo) - eps - grid_lo) / cell).astype(np.int64), 0, dims - 1)
+        i1 = np.clip(np.floor((np.asarray(hi) + eps - grid_lo) / cell).astype(np.int64), 0, dims - 1)
+        xy = np.stack(np.meshgrid(np.arange(i0[0], i1[0] + 1), np.arange(i0[1], i1[1] + 1), indexing="ij"), -1).reshape(-1, 2)
+        base = (xy[:, 0] * dims[1] + xy[:, 1]) * dims[2]
+        starts = np.searchsorted(sorted_key, base + i0[2], side="left")
+        ends = np.searchsorted(sorted_key, base + i1[2], side="right")
+        return np.concatenate([order[a:b] for a, b in zip(starts, ends)]) if len(starts) else order[:0]
+
     for x0, y0, z0, x1, y1, z1 in boxes:
-        a, b = np.searchsorted(xs, [x0 - eps, x1 + eps])
-        idx = order[a:b]
+        idx = candidates((x0, y0, z0), (x1, y1, z1))
         p = samples[idx]
         inside = ((p[..., 0] >= x0 - eps) & (p[..., 0] <= x1 + eps) & (p[..., 1] >= y0 - eps) & (p[..., 1] <= y1 + eps)
                   & (p[..., 2] >= z0 - eps) & (p[..., 2] <= z1 + eps)).all(axis=1)
         hidden[idx[inside]] = True
     for cx, cy, r, z0, z1 in cylinders:
-        a, b = np.searchsorted(xs, [cx - r - eps, cx + r + eps])
-        idx = order[a:b]
+        idx = candidates((cx - r, cy - r, z0), (cx + r, cy + r, z1))
         p = samples[idx]
         # the mesh is a polygon inscribed in the circle: test against its inner radius
         n_seg = 10
