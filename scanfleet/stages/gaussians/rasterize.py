@@ -25,6 +25,7 @@ memory.
 
 from __future__ import annotations
 
+import bisect
 import logging
 import math
 from dataclasses import dataclass, field
@@ -144,13 +145,34 @@ class Projection:
     """Visible Gaussians of one camera after EWA projection (all tensors indexed by visible Gaussian)."""
 
     ids: torch.Tensor  # (V,) int64 indices into the input Gaussians
-    means2d: torch.Tensor  # (V, 2) pixels
-    conics: torch.Tensor  # (V, 3) inverse 2D covariance (a, b, c): sigma = 0.5 (a dx^2 + c dy^2) + b dx dy
-    depths: torch.Tensor  # (V,) camera z, metres
-    opacities: torch.Tensor  # (V,)
-    colors: torch.Tensor  # (V, 3)
+    packed: torch.Tensor  # (V, 10): u, v (px), conic a, b, c, opacity, r, g, b, camera z (m); differentiable
     pixel_bounds: torch.Tensor  # (V, 4) int64 inclusive pixel bbox (col_min, col_max, row_min, row_max)
     radii: torch.Tensor  # (V,) int64 max bbox half extent in pixels
+
+    @property
+    def means2d(self) -> torch.Tensor:
+        """(V, 2) projected means, pixels."""
+        return self.packed[:, 0:2]
+
+    @property
+    def conics(self) -> torch.Tensor:
+        """(V, 3) inverse 2D covariance (a, b, c): sigma = 0.5 (a dx^2 + c dy^2) + b dx dy."""
+        return self.packed[:, 2:5]
+
+    @property
+    def opacities(self) -> torch.Tensor:
+        """(V,) opacities."""
+        return self.packed[:, 5]
+
+    @property
+    def colors(self) -> torch.Tensor:
+        """(V, 3) colours (SH evaluated)."""
+        return self.packed[:, 6:9]
+
+    @property
+    def depths(self) -> torch.Tensor:
+        """(V,) camera z, metres."""
+        return self.packed[:, 9]
 
 
 def project_gaussians(means, quats, scales, opacities, colors, sh_degree, viewmat, K, width, height, near, far) -> Projection:
@@ -159,13 +181,12 @@ def project_gaussians(means, quats, scales, opacities, colors, sh_degree, viewma
         z_all = means.detach() @ viewmat[2, :3] + viewmat[2, 3]
         in_depth = (z_all > near) & (z_all < far) & (opacities.detach() >= ALPHA_THRESHOLD)
         ids = torch.nonzero(in_depth).squeeze(1)
-    m = means[ids]
+    m = means.index_select(0, ids)
     rot_w2c, t_w2c = viewmat[:3, :3], viewmat[:3, 3]
     p_cam = m @ rot_w2c.T + t_w2c
     x, y, z = p_cam.unbind(-1)
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     inv_z = 1.0 / z
-    means2d = torch.stack([fx * x * inv_z + cx, fy * y * inv_z + cy], dim=-1)
     # Jacobian of the perspective projection, with the view-frustum clamp of 3DGS/gsplat (1.3 x fov).
     tan_fovx, tan_fovy = 0.5 * width / fx, 0.5 * height / fy
     lim_x_pos, lim_x_neg = (width - cx) / fx + 0.3 * tan_fovx, cx / fx + 0.3 * tan_fovx
@@ -176,38 +197,39 @@ def project_gaussians(means, quats, scales, opacities, colors, sh_degree, viewma
     jac = torch.stack(
         [fx * inv_z, zeros, -fx * tx * inv_z * inv_z, zeros, fy * inv_z, -fy * ty * inv_z * inv_z], dim=-1
     ).reshape(-1, 2, 3)
-    rs = quaternion_to_rotation(quats[ids]) * scales[ids][:, None, :]  # R S, (V, 3, 3)
+    rs = quaternion_to_rotation(quats.index_select(0, ids)) * scales.index_select(0, ids)[:, None, :]  # R S
     t = (jac @ rot_w2c) @ rs  # (V, 2, 3)
     cov = t @ t.transpose(1, 2)  # (V, 2, 2)
     c00 = cov[:, 0, 0] + EPS2D
     c01 = cov[:, 0, 1]
     c11 = cov[:, 1, 1] + EPS2D
-    det = c00 * c11 - c01 * c01
-    conics = torch.stack([c11 / det, -c01 / det, c00 / det], dim=-1)
-    op = opacities[ids]
+    inv_det = 1.0 / (c00 * c11 - c01 * c01)
+    op = opacities.index_select(0, ids)
     if sh_degree is None:
-        col = colors[ids]
+        col = colors.index_select(0, ids)
     else:
         cam_center = -rot_w2c.T @ t_w2c
-        col = evaluate_sh(sh_degree, colors[ids], m - cam_center)
+        col = evaluate_sh(sh_degree, colors.index_select(0, ids), m - cam_center)
+    packed = torch.cat(
+        [(fx * x * inv_z + cx)[:, None], (fy * y * inv_z + cy)[:, None], (c11 * inv_det)[:, None],
+         (-c01 * inv_det)[:, None], (c00 * inv_det)[:, None], op[:, None], col, z[:, None]],
+        dim=1,
+    )
     with torch.no_grad():
         # Exact bbox of the ellipse where alpha >= 1/255: sigma <= log(255 * opacity).
         extent = torch.sqrt(2.0 * torch.log(op.detach() / ALPHA_THRESHOLD).clamp_min(0.0))
         rx = extent * torch.sqrt(c00.detach())
         ry = extent * torch.sqrt(c11.detach())
-        u, v = means2d.detach().unbind(-1)
+        u, v = packed[:, 0].detach(), packed[:, 1].detach()
         col_min = torch.ceil(u - rx - 0.5).clamp_min(0)
         col_max = torch.floor(u + rx - 0.5).clamp_max(width - 1)
         row_min = torch.ceil(v - ry - 0.5).clamp_min(0)
         row_max = torch.floor(v + ry - 0.5).clamp_max(height - 1)
-        on_image = (col_min <= col_max) & (row_min <= row_max) & (det.detach() > 0)
+        on_image = (col_min <= col_max) & (row_min <= row_max) & (inv_det.detach() > 0)
         keep = torch.nonzero(on_image).squeeze(1)
         bounds = torch.stack([col_min, col_max, row_min, row_max], dim=-1)[keep].long()
         radii = torch.ceil(torch.maximum(rx, ry))[keep].long()
-    return Projection(
-        ids=ids[keep], means2d=means2d[keep], conics=conics[keep], depths=z[keep], opacities=op[keep],
-        colors=col[keep], pixel_bounds=bounds, radii=radii,
-    )
+    return Projection(ids=ids[keep], packed=packed.index_select(0, keep), pixel_bounds=bounds, radii=radii)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -240,49 +262,55 @@ def _ellipse_touches_rectangles(mean, conic, log_level, x0, x1, y0, y1):
     best = torch.full_like(mx, float("inf"))
     for xe in (x0, x1):  # vertical edges: dx fixed, minimise over dy in [y0 - my, y1 - my]
         dx = xe - mx
-        dy = (-b * dx / c).clamp(min=y0 - my, max=y1 - my)
+        dy = torch.minimum(torch.maximum(-b * dx / c, y0 - my), y1 - my)
         best = torch.minimum(best, 0.5 * (a * dx * dx + c * dy * dy) + b * dx * dy)
     for ye in (y0, y1):  # horizontal edges
         dy = ye - my
-        dx = (-b * dy / a).clamp(min=x0 - mx, max=x1 - mx)
+        dx = torch.minimum(torch.maximum(-b * dy / a, x0 - mx), x1 - mx)
         best = torch.minimum(best, 0.5 * (a * dx * dx + c * dy * dy) + b * dx * dy)
     return inside | (best <= log_level)
 
 
-def build_tile_plan(proj: Projection, width: int, height: int, tile_size: int, max_gaussians_per_tile: int, exact_tile_test: bool) -> TilePlan:
+def build_tile_plan(proj: Projection, width: int, height: int, tile_size: int, max_gaussians_per_tile: int | None,
+                    exact_tile_test: bool) -> TilePlan:
     """Bin visible Gaussians into tiles and depth-sort each tile's list; caps each tile at the budget."""
-    device = proj.means2d.device
+    device = proj.packed.device
     tiles_x, tiles_y = -(-width // tile_size), -(-height // tile_size)
     n_tiles = tiles_x * tiles_y
     with torch.no_grad():
-        b = proj.pixel_bounds
+        packed = proj.packed.detach()
+        by_depth = torch.argsort(packed[:, 9])  # pairs are generated near to far, then stably grouped by tile
+        b = proj.pixel_bounds.index_select(0, by_depth)
         tx0, tx1 = b[:, 0] // tile_size, b[:, 1] // tile_size
         ty0, ty1 = b[:, 2] // tile_size, b[:, 3] // tile_size
         span_x = tx1 - tx0 + 1
         per_gauss = span_x * (ty1 - ty0 + 1)
         gauss = torch.repeat_interleave(torch.arange(len(per_gauss), device=device), per_gauss)
         starts = torch.cumsum(per_gauss, 0) - per_gauss
-        local = torch.arange(len(gauss), device=device) - starts[gauss]
-        tile_x = tx0[gauss] + local % span_x[gauss]
-        tile_y = ty0[gauss] + local // span_x[gauss]
+        local = torch.arange(len(gauss), device=device) - starts.index_select(0, gauss)
+        span_g = span_x.index_select(0, gauss)
+        tile_x = tx0.index_select(0, gauss) + local % span_g
+        tile_y = ty0.index_select(0, gauss) + local // span_g
         n_bbox_pairs = len(gauss)
         if exact_tile_test and len(gauss):
-            # Only pairs whose Gaussian has several tiles can be rejected; test them all anyway (cheap).
-            px0 = (tile_x * tile_size).to(proj.means2d.dtype) + 0.5
-            py0 = (tile_y * tile_size).to(proj.means2d.dtype) + 0.5
-            px1 = torch.clamp_max(px0 + (tile_size - 1), width - 0.5)
-            py1 = torch.clamp_max(py0 + (tile_size - 1), height - 0.5)
-            log_level = torch.log(proj.opacities.detach() / ALPHA_THRESHOLD)[gauss]
-            touch = _ellipse_touches_rectangles(
-                proj.means2d.detach()[gauss], proj.conics.detach()[gauss], log_level, px0, px1, py0, py1
-            ) | (per_gauss[gauss] == 1)
-            gauss, tile_x, tile_y = gauss[touch], tile_x[touch], tile_y[touch]
-        tile = tile_y * tiles_x + tile_x
-        depth_rank = torch.empty_like(proj.depths, dtype=torch.long)
-        depth_rank[torch.argsort(proj.depths.detach())] = torch.arange(len(proj.depths), device=device)
-        key = tile * max(len(proj.depths), 1) + depth_rank[gauss]
-        order = torch.argsort(key)
-        gauss, tile = gauss[order], tile[order]
+            multi = torch.nonzero(per_gauss.index_select(0, gauss) > 1).squeeze(1)  # single-tile pairs always pass
+            if len(multi):
+                gm = gauss.index_select(0, multi)
+                px0 = (tile_x.index_select(0, multi) * tile_size).to(packed.dtype) + 0.5
+                py0 = (tile_y.index_select(0, multi) * tile_size).to(packed.dtype) + 0.5
+                px1 = torch.clamp_max(px0 + (tile_size - 1), width - 0.5)
+                py1 = torch.clamp_max(py0 + (tile_size - 1), height - 0.5)
+                g_rows = packed.index_select(0, by_depth).index_select(0, gm)
+                log_level = torch.log(g_rows[:, 5] / ALPHA_THRESHOLD)
+                touch = _ellipse_touches_rectangles(g_rows[:, 0:2], g_rows[:, 2:5], log_level, px0, px1, py0, py1)
+                keep = torch.ones(len(gauss), dtype=torch.bool, device=device)
+                keep.index_copy_(0, multi, touch)
+                kept = torch.nonzero(keep).squeeze(1)
+                gauss, tile_x, tile_y = gauss.index_select(0, kept), tile_x.index_select(0, kept), tile_y.index_select(0, kept)
+        tile = (tile_y * tiles_x + tile_x).to(torch.int32)
+        tile_sorted, order = torch.sort(tile, stable=True)
+        gauss = by_depth.index_select(0, gauss.index_select(0, order))
+        tile = tile_sorted.long()
         counts = torch.bincount(tile, minlength=n_tiles)
         offsets = torch.cumsum(counts, 0) - counts
         dropped = 0
@@ -311,166 +339,213 @@ def _pixel_basis(tile_size: int, dtype, device) -> torch.Tensor:
     return torch.stack([px * px, px * py, py * py, px, py, torch.ones_like(px)])
 
 
-def pair_log_alpha_coefficients(means2d, conics, opacities, pair_gaussian, pair_tile, tiles_x, tile_size):
-    """Per (tile, Gaussian) pair (M, 6) coefficients c with log(raw alpha) = c . [x^2, xy, y^2, x, y, 1] (tile-local)."""
-    tile_cx = (pair_tile % tiles_x).to(means2d.dtype) * tile_size + tile_size / 2.0
-    tile_cy = (pair_tile // tiles_x).to(means2d.dtype) * tile_size + tile_size / 2.0
-    m = means2d[pair_gaussian]
-    mx, my = m[:, 0] - tile_cx, m[:, 1] - tile_cy
-    con = conics[pair_gaussian]
-    a, b, c = con[:, 0], con[:, 1], con[:, 2]
-    log_o = torch.log(opacities[pair_gaussian])
-    return torch.stack(
-        [-0.5 * a, -b, -0.5 * c, a * mx + b * my, b * mx + c * my,
-         log_o - (0.5 * a * mx * mx + b * mx * my + 0.5 * c * my * my)],
-        dim=-1,
-    )
+def _pair_tables(packed, plan: TilePlan):
+    """Per (tile, Gaussian) pair: log-alpha coefficients (M+1, 6) and features (M+1, 4), last row = padding.
+
+    log(raw alpha) of a pair at tile-local pixel (x, y) is coef . [x^2, xy, y^2, x, y, 1]; the padding
+    row gives alpha = 0. Also returns the local means (mx, my) (M,) used by the backward pass.
+    """
+    ts = plan.tile_size
+    m = plan.pair_gaussian.shape[0]
+    rows = packed.index_select(0, plan.pair_gaussian)  # (M, 10)
+    tile_cx = (plan.pair_tile % plan.tiles_x).to(packed.dtype) * ts + ts / 2.0
+    tile_cy = (plan.pair_tile // plan.tiles_x).to(packed.dtype) * ts + ts / 2.0
+    mx, my = rows[:, 0] - tile_cx, rows[:, 1] - tile_cy
+    a, b, c = rows[:, 2], rows[:, 3], rows[:, 4]
+    coef = packed.new_empty(m + 1, 6)
+    coef[:m, 0] = -0.5 * a
+    coef[:m, 1] = -b
+    coef[:m, 2] = -0.5 * c
+    amx_bmy = a * mx + b * my
+    bmx_cmy = b * mx + c * my
+    coef[:m, 3] = amx_bmy
+    coef[:m, 4] = bmx_cmy
+    coef[:m, 5] = torch.log(rows[:, 5]) - 0.5 * (mx * amx_bmy + my * bmx_cmy)
+    coef[m] = 0.0
+    coef[m, 5] = _DUMMY_LOG_OPACITY
+    feat = packed.new_zeros(m + 1, 4)
+    feat[:m] = rows[:, 6:10]
+    return coef, feat, rows, mx, my
+
+
+def _pair_tables_backward(grad_coef, grad_feat, rows, mx, my, pair_gaussian, n_visible):
+    """Chain rule from per-pair coefficient/feature gradients to the packed per-Gaussian tensor (V, 10)."""
+    h0, h1, h2, h3, h4, h5 = grad_coef.unbind(1)
+    a, b, c, o = rows[:, 2], rows[:, 3], rows[:, 4], rows[:, 5]
+    amx_bmy = a * mx + b * my
+    bmx_cmy = b * mx + c * my
+    grad_rows = torch.empty_like(rows)
+    grad_rows[:, 0] = h3 * a + h4 * b - h5 * amx_bmy
+    grad_rows[:, 1] = h3 * b + h4 * c - h5 * bmx_cmy
+    grad_rows[:, 2] = -0.5 * h0 + h3 * mx - 0.5 * h5 * mx * mx
+    grad_rows[:, 3] = -h1 + h3 * my + h4 * mx - h5 * mx * my
+    grad_rows[:, 4] = -0.5 * h2 + h4 * my - 0.5 * h5 * my * my
+    grad_rows[:, 5] = h5 / o
+    grad_rows[:, 6:10] = grad_feat
+    return rows.new_zeros(n_visible, rows.shape[1]).index_add_(0, pair_gaussian, grad_rows)
 
 
 @dataclass
 class _ChunkRecord:
-    """What the backward pass needs of one forward chunk (saved instead of recomputed)."""
+    """What the backward pass needs of one forward chunk (saved, not recomputed)."""
 
-    start: int  # first slot of the chunk in the group's padded lists
-    weights: torch.Tensor  # (A, c, P) w = alpha * T_before
-    odds: torch.Tensor  # (A, c, P) alpha / (1 - alpha)
-    clamped: torch.Tensor | None  # (A, c, P) bool, pairs whose alpha hit MAX_ALPHA (None when there are none)
-    newly_done: torch.Tensor | None  # (A, P) bool, pixels that terminated in this chunk
-    subset: torch.Tensor | None  # indices into the previous chunk's tiles when the group was compacted before it
-
-
-@dataclass
-class _GroupRecord:
-    """One group of tiles composited together."""
-
-    tiles: torch.Tensor  # (A,) tile ids
-    pair_index: torch.Tensor  # (A, Lpad) row of each slot in the pair table (pad row for empty slots)
-    chunks: list = field(default_factory=list)
+    n_tiles: int  # the chunk covers the first n_tiles of the group's current tiles
+    pair_index: torch.Tensor  # (n, c) pair-table row of each slot (the padding row for empty slots)
+    feat: torch.Tensor  # (n, c, F) features of the slots
+    weights: torch.Tensor  # (n, c, P) w = alpha * T_before
+    odds: torch.Tensor  # (n, c, P) alpha / (1 - alpha)
+    unclamped: torch.Tensor | None  # (n, c, P) 1.0 where alpha < MAX_ALPHA, 0.0 where clamped (None: none clamped)
+    newly_done: torch.Tensor | None  # (n, P) bool, pixels that terminated in this chunk
+    subset: torch.Tensor | None  # when not None, the group was compacted to these current tiles before this chunk
 
 
-def _composite_group(rows, t_start, basis, chunk, opaque_chunks, save, stats):
-    """Composite one group (rows (A, Lpad, 6+F)) front to back; returns (acc (A,P,F), T_final (A,P), chunk records)."""
-    n_tiles, n_slots, _ = rows.shape
-    dtype, device = rows.dtype, rows.device
+def _composite_group(coef_rows, feat_rows, pair_index, counts, t_start, basis, chunk, opaque_chunks, save, stats):
+    """Composite one group front to back; returns (acc (A, P, F), T_final (A, P), chunk records).
+
+    Tiles are sorted by pair count (largest first), so the tiles that still have pairs at a slot are a
+    prefix of the current tile list: a chunk covers only them (no padding beyond chunk rounding). When at
+    least half of the tiles have terminated, the group is compacted to the rest.
+    """
+    n_group, n_slots, _ = coef_rows.shape
+    dtype, device = coef_rows.dtype, coef_rows.device
     n_pix = basis.shape[1]
-    n_feat = rows.shape[2] - 6
+    n_feat = feat_rows.shape[2]
     one = torch.ones((), dtype=dtype, device=device)
-    acc_out = torch.zeros(n_tiles, n_pix, n_feat, dtype=dtype, device=device)
-    t_final_out = torch.ones(n_tiles, n_pix, dtype=dtype, device=device)
+    acc_out = t_final_out = None
     records = []
-    cur = torch.arange(n_tiles, device=device)  # group tiles still being composited
+    cur = None  # group-local indices of the current tiles (None: all, in order)
+    neg_counts = [-x for x in counts]
     t_carry = t_start.clone()
     t_final = torch.ones_like(t_carry)
-    acc = torch.zeros(n_tiles, n_pix, n_feat, dtype=dtype, device=device)
-    rows_cur = rows
+    acc = torch.zeros(n_group, n_pix, n_feat, dtype=dtype, device=device)
     subset = None
+    base = 0  # slot of column 0 of coef_rows / feat_rows / pair_index (they are cut on compaction)
     for start in range(0, n_slots, chunk):
-        coef = rows_cur[:, start:start + chunk, :6]
-        feat = rows_cur[:, start:start + chunk, 6:]
-        a_cur = coef.shape[0]
+        n = bisect.bisect_left(neg_counts, -start)  # tiles with count > start
+        if n == 0:
+            break
+        sl = slice(start - base, start - base + chunk)
+        coef, feat = coef_rows[:n, sl], feat_rows[:n, sl]
+        t_cur = t_carry[:n]
         # log alpha = coef . basis. Clamp before exp: exp of very negative numbers would give denormals,
-        # and any arithmetic on denormals is ~30x slower on x86. Skipped pairs get alpha exactly 0.
+        # and arithmetic on denormals is ~30x slower on x86. Skipped pairs get alpha exactly 0.
         alpha = torch.matmul(coef, basis).clamp_(min=_MIN_LOG_ALPHA).exp_()
         alpha = F.threshold(alpha, ALPHA_THRESHOLD, 0.0, inplace=True)
-        clamped = None
+        unclamped = None
         if opaque_chunks[start // chunk]:
-            clamped = alpha > MAX_ALPHA
+            unclamped = (alpha <= MAX_ALPHA).to(dtype) if save else None
             alpha.clamp_(max=MAX_ALPHA)
         # Transmittance: cumprod over [T_start, 1 - alpha_0, 1 - alpha_1, ...] gives T before and after each pair.
-        trans = torch.empty(a_cur, chunk + 1, n_pix, dtype=dtype, device=device)
-        trans[:, 0] = t_carry
+        trans = torch.empty(n, chunk + 1, n_pix, dtype=dtype, device=device)
+        trans[:, 0] = t_cur
         one_minus = trans[:, 1:]
         torch.sub(one, alpha, out=one_minus)
         trans = torch.cumprod(trans, dim=1)
-        t_before = trans[:, :-1]
         last = trans[:, -1]
-        newly_done = (last <= TRANSMITTANCE_EPS) & (t_carry > 0)
-        if bool(newly_done.any()):
-            keep = trans[:, 1:] > TRANSMITTANCE_EPS  # a prefix of the chunk for every pixel
-            t_end = torch.where(keep, trans[:, 1:], 2.0).amin(dim=1)
-            t_end = torch.where(t_end > 1.0, t_carry, t_end)  # nothing kept: T stays at its start value
-            t_final = torch.where(newly_done, t_end, t_final)
-            t_carry = torch.where(newly_done, torch.zeros_like(t_carry), last)
+        newly_done = (last <= TRANSMITTANCE_EPS) & (t_cur > 0)
+        terminated = bool(newly_done.any())
+        if terminated:
+            # Past the cut-off T may underflow into denormals; zero everything below 1e-30 (compares only).
+            trans = F.threshold(trans, 1e-30, 0.0, inplace=True)
+            keep = torch.ceil_(F.threshold(trans[:, 1:], TRANSMITTANCE_EPS, 0.0))  # 1.0 while T_after > eps
             alpha.mul_(keep)
-            t_before.masked_fill_(~keep, 0.0)  # past termination T may underflow to denormals: drop them
+        t_before = trans[:, :-1]
+        weights = t_before * alpha
+        if terminated:
+            t_end = t_cur - weights.sum(dim=1)  # T after the last composited pair
+            t_final[:n] = torch.where(newly_done, t_end, t_final[:n])
+            t_carry[:n] = torch.where(newly_done, torch.zeros_like(last), last)
         else:
             newly_done = None
-            t_carry = last.clone()
-        weights = t_before * alpha
-        acc.baddbmm_(weights.transpose(1, 2), feat)
+            t_carry[:n] = last
+        acc[:n].baddbmm_(weights.transpose(1, 2), feat)
         if stats is not None:
             stats["evaluated_pairs"] += alpha.numel()
             stats["composited_pairs"] += int((weights > 0).sum())
         if save:
             odds = alpha.div_(one_minus)  # alpha is no longer needed
-            records.append(_ChunkRecord(start, weights, odds, clamped, newly_done, subset))
+            records.append(_ChunkRecord(n, pair_index[:n, sl], feat, weights, odds, unclamped, newly_done, subset))
         subset = None
-        alive = t_carry.amax(dim=1) > 0
-        n_alive = int(alive.sum())
-        if n_alive == 0:
-            break
-        if n_alive <= a_cur // 2 and start + chunk < n_slots:
-            # Compact: most tiles of the group are finished; write them out and carry on with the rest.
-            done_tiles = torch.nonzero(~alive).squeeze(1)
-            acc_out[cur[done_tiles]] = acc[done_tiles]
-            t_final_out[cur[done_tiles]] = t_final[done_tiles]
-            subset = torch.nonzero(alive).squeeze(1)
-            cur, acc, t_final, t_carry = cur[subset], acc[subset], t_final[subset], t_carry[subset]
-            rows_cur = rows_cur[subset]
+        if terminated:
+            alive = t_carry.amax(dim=1) > 0
+            alive[n:] = False  # tiles without pairs left are finished too
+            n_alive = int(alive.sum())
+            if n_alive == 0:
+                break
+            if n_alive <= len(neg_counts) // 2 and start + chunk < n_slots:
+                # Compact: write finished tiles out, keep the rest (still sorted by count).
+                if acc_out is None:
+                    acc_out = torch.zeros(n_group, n_pix, n_feat, dtype=dtype, device=device)
+                    t_final_out = torch.ones(n_group, n_pix, dtype=dtype, device=device)
+                keep_tiles = torch.nonzero(alive).squeeze(1)
+                done_tiles = torch.nonzero(~alive).squeeze(1)
+                cur_ids = torch.arange(len(neg_counts), device=device) if cur is None else cur
+                acc_out[cur_ids[done_tiles]] = acc[done_tiles]
+                t_final_out[cur_ids[done_tiles]] = torch.where(
+                    t_carry[done_tiles] > 0, t_carry[done_tiles], t_final[done_tiles]
+                )
+                cur = cur_ids[keep_tiles]
+                acc, t_final, t_carry = acc[keep_tiles], t_final[keep_tiles], t_carry[keep_tiles]
+                base = start + chunk
+                cut = slice(base - (start - sl.start), None)
+                coef_rows, feat_rows = coef_rows[keep_tiles, cut], feat_rows[keep_tiles, cut]
+                pair_index = pair_index[keep_tiles, cut]
+                neg_counts = [neg_counts[i] for i in keep_tiles.tolist()]
+                subset = keep_tiles
     t_final = torch.where(t_carry > 0, t_carry, t_final)
+    if cur is None:
+        return acc, t_final, records
     acc_out[cur] = acc
     t_final_out[cur] = t_final
     return acc_out, t_final_out, records
 
 
-def _group_backward(records, rows, grad_acc, remaining, basis_t, chunk):
-    """Replay a group's chunks front to back; returns (A, Lpad, 6+F) gradients of its pair rows."""
-    grad_rows = torch.zeros_like(rows)
-    cur = None  # indices of the group tiles in the current chunk (None = all)
-    rows_cur, g_cur, rem = rows, grad_acc, remaining
+def _group_backward(records, grad_acc, remaining, basis_t, grad_coef_table, grad_feat_table):
+    """Replay a group's chunks front to back, writing pair gradients into the (M+1, .) tables."""
+    g_cur, rem = grad_acc, remaining
     for rec in records:
         if rec.subset is not None:
-            cur = rec.subset if cur is None else cur[rec.subset]
-            rows_cur, g_cur, rem = rows_cur[rec.subset], g_cur[rec.subset], rem[rec.subset]
-        sl = slice(rec.start, rec.start + chunk)
-        feat = rows_cur[:, sl, 6:]
-        g_dot_f = torch.matmul(feat, g_cur.transpose(1, 2))  # (A, c, P)
-        grad_feat = torch.matmul(rec.weights, g_cur)  # (A, c, F)
+            g_cur, rem = g_cur[rec.subset], rem[rec.subset]
+        n = rec.n_tiles
+        g = g_cur[:n]
+        g_dot_f = torch.matmul(rec.feat, g.transpose(1, 2))  # (n, c, P)
+        grad_feat = torch.matmul(rec.weights, g)  # (n, c, F)
         wgf = g_dot_f.mul_(rec.weights)
         suffix = torch.cumsum(wgf, dim=1)
-        torch.sub(rem[:, None, :], suffix, out=suffix)  # derivative mass of the pairs behind each pair
-        rem = suffix[:, -1].clone()
-        if rec.newly_done is not None:
-            rem = torch.where(rec.newly_done, torch.zeros_like(rem), rem)
+        torch.sub(rem[:n, None, :], suffix, out=suffix)  # derivative mass of the pairs behind each pair
+        if rec.newly_done is None:
+            rem[:n] = suffix[:, -1]
+        else:
+            rem[:n] = torch.where(rec.newly_done, torch.zeros_like(suffix[:, -1]), suffix[:, -1])
         # d L / d log alpha_i = w_i G.f_i - alpha_i / (1 - alpha_i) * (sum_{j>i} w_j G.f_j + T_N dL/dT_N)
         g_log_alpha = wgf.addcmul_(rec.odds, suffix, value=-1.0)
-        if rec.clamped is not None:
-            g_log_alpha.masked_fill_(rec.clamped, 0.0)
-        grad_coef = torch.matmul(g_log_alpha, basis_t)  # (A, c, 6)
-        block = torch.cat([grad_coef, grad_feat], dim=-1)
-        if cur is None:
-            grad_rows[:, sl] = block
-        else:
-            grad_rows[cur, sl] = block
-    return grad_rows
+        if rec.unclamped is not None:
+            g_log_alpha.mul_(rec.unclamped)
+        grad_coef = torch.matmul(g_log_alpha, basis_t)  # (n, c, 6)
+        flat_index = rec.pair_index.reshape(-1)  # padding slots all write the padding row (dropped)
+        grad_coef_table.index_copy_(0, flat_index, grad_coef.reshape(-1, grad_coef.shape[-1]))
+        grad_feat_table.index_copy_(0, flat_index, grad_feat.reshape(-1, grad_feat.shape[-1]))
 
 
-class _TileCompositeFunction(torch.autograd.Function):
-    """Front-to-back compositing of per-pair coefficients and features into tiles, with a hand-written backward."""
+def _auto_tile_group(tile_size: int, chunk_size: int) -> int:
+    """Tiles per group so that one chunk holds about 2^17 (pixel, pair) elements (512 KB in float32)."""
+    return max(1, (1 << 17) // (tile_size * tile_size * chunk_size))
+
+
+class _TileRasterFunction(torch.autograd.Function):
+    """Packed projected Gaussians (V, 10) -> tiles (T, P, 4) accumulated rgb+depth and (T, P) final transmittance."""
 
     @staticmethod
-    def forward(ctx, pair_coef, pair_feat, pair_opacity, plan: TilePlan, chunk_size: int, tile_group: int, stats: dict | None):
-        device, dtype = pair_coef.device, pair_coef.dtype
+    def forward(ctx, packed, plan: TilePlan, chunk_size: int, tile_group: int, stats: dict | None):
+        device, dtype = packed.device, packed.dtype
         ts = plan.tile_size
         n_tiles, n_pix = plan.tiles_x * plan.tiles_y, ts * ts
         basis = _pixel_basis(ts, dtype, device)
-        n_feat = pair_feat.shape[1]
-        save = ctx.needs_input_grad[0] or ctx.needs_input_grad[1]
-        pad_coef = torch.zeros(1, 6, dtype=dtype, device=device)
-        pad_coef[0, 5] = _DUMMY_LOG_OPACITY
-        table = torch.cat([torch.cat([pair_coef, pad_coef]), torch.cat([pair_feat, pair_feat.new_zeros(1, n_feat)])], dim=1)
-        opaque = torch.cat([pair_opacity > MAX_ALPHA, torch.zeros(1, dtype=torch.bool, device=device)])
-        pad_row = table.shape[0] - 1
+        save = ctx.needs_input_grad[0]
+        coef_table, feat_table, rows, mx, my = _pair_tables(packed, plan)
+        opaque = torch.cat([rows[:, 5] > MAX_ALPHA, torch.zeros(1, dtype=torch.bool, device=device)])
+        pad_row = coef_table.shape[0] - 1
+        n_feat = feat_table.shape[1]
 
         # Pixels outside the image start terminated (transmittance 0); they are cropped away.
         rows_i = torch.arange(plan.tiles_y * ts, device=device)
@@ -483,33 +558,45 @@ class _TileCompositeFunction(torch.autograd.Function):
         order = torch.argsort(counts, descending=True, stable=True)
         counts_sorted = counts[order].tolist()
         n_nonempty = sum(1 for x in counts_sorted if x > 0)
+        any_opaque = bool(opaque.any())
         if stats is not None:
-            stats.update(evaluated_pairs=0, composited_pairs=0, groups=0)
+            stats.update(evaluated_pairs=0, composited_pairs=0)
         groups = []
         for g0 in range(0, n_nonempty, tile_group):
             tiles = order[g0:g0 + tile_group]
-            n_slots = -(-counts_sorted[g0] // chunk_size) * chunk_size
+            group_counts = counts_sorted[g0:g0 + len(tiles)]
+            n_slots = -(-group_counts[0] // chunk_size) * chunk_size
             slots = torch.arange(n_slots, device=device)
             pair_index = torch.where(slots[None, :] < counts[tiles][:, None], offsets[tiles][:, None] + slots[None, :], pad_row)
-            rows = table[pair_index]  # (A, Lpad, 6 + F)
-            opaque_chunks = opaque[pair_index].reshape(len(tiles), -1, chunk_size).any(dim=2).any(dim=0).tolist()
+            flat_index = pair_index.reshape(-1)
+            coef_rows = coef_table.index_select(0, flat_index).view(len(tiles), n_slots, 6)
+            feat_rows = feat_table.index_select(0, flat_index).view(len(tiles), n_slots, n_feat)
+            if any_opaque:
+                opaque_chunks = (
+                    opaque.index_select(0, flat_index).view(len(tiles), -1, chunk_size).any(dim=2).any(dim=0).tolist()
+                )
+            else:
+                opaque_chunks = [False] * (n_slots // chunk_size)
             t_start = on_image[tiles].to(dtype)
-            acc_g, t_final_g, records = _composite_group(rows, t_start, basis, chunk_size, opaque_chunks, save, stats)
+            acc_g, t_final_g, records = _composite_group(
+                coef_rows, feat_rows, pair_index, group_counts, t_start, basis, chunk_size, opaque_chunks, save, stats
+            )
             acc[tiles] = acc_g
             t_final[tiles] = t_final_g
             if save:
-                groups.append(_GroupRecord(tiles, pair_index, records))
-        if stats is not None:
-            stats["groups"] = len(groups)
-        ctx.plan, ctx.chunk_size, ctx.groups = plan, chunk_size, groups
-        ctx.save_for_backward(table, acc, t_final)
+                groups.append((tiles, records))
+        ctx.groups = groups
+        ctx.tile_size = ts
+        ctx.pair_gaussian = plan.pair_gaussian
+        ctx.n_visible = packed.shape[0]
+        ctx.save_for_backward(acc, t_final, rows, mx, my)
         return acc, t_final
 
     @staticmethod
     def backward(ctx, grad_acc, grad_t_final):
-        table, acc, t_final = ctx.saved_tensors
-        device, dtype = table.device, table.dtype
-        basis_t = _pixel_basis(ctx.plan.tile_size, dtype, device).T.contiguous()
+        acc, t_final, rows, mx, my = ctx.saved_tensors
+        device, dtype = acc.device, acc.dtype
+        basis_t = _pixel_basis(ctx.tile_size, dtype, device).T.contiguous()
         if grad_acc is None:
             grad_acc = torch.zeros_like(acc)
         if grad_t_final is None:
@@ -517,13 +604,16 @@ class _TileCompositeFunction(torch.autograd.Function):
         grad_acc = grad_acc.contiguous()
         # Per pixel: sum_j w_j G.f_j + T_N dL/dT_N over all pairs; decreases as pairs are visited.
         remaining = (grad_acc * acc).sum(-1) + t_final * grad_t_final
-        grad_table = torch.zeros_like(table)
-        for group in ctx.groups:
-            rows = table[group.pair_index]
-            grad_rows = _group_backward(group.chunks, rows, grad_acc[group.tiles], remaining[group.tiles], basis_t, ctx.chunk_size)
-            grad_table[group.pair_index] = grad_rows  # pad slots all write the pad row, which is dropped
-        grad_table = grad_table[:-1]
-        return grad_table[:, :6], grad_table[:, 6:], None, None, None, None, None
+        n_pairs = rows.shape[0]
+        grad_coef = torch.zeros(n_pairs + 1, 6, dtype=dtype, device=device)
+        grad_feat = torch.zeros(n_pairs + 1, acc.shape[-1], dtype=dtype, device=device)
+        for tiles, records in ctx.groups:
+            _group_backward(records, grad_acc[tiles], remaining[tiles], basis_t, grad_coef, grad_feat)
+        ctx.groups = None
+        grad_packed = _pair_tables_backward(
+            grad_coef[:-1], grad_feat[:-1], rows, mx, my, ctx.pair_gaussian, ctx.n_visible
+        )
+        return grad_packed, None, None, None, None
 
 
 def _tiles_to_image(tiles: torch.Tensor, plan: TilePlan) -> torch.Tensor:
@@ -540,13 +630,10 @@ def _rasterize_torch(means, quats, scales, opacities, colors, sh_degree, viewmat
     """Pure-PyTorch tiled backend of rasterize()."""
     proj = project_gaussians(means, quats, scales, opacities, colors, sh_degree, viewmat, K, width, height, near, far)
     plan = build_tile_plan(proj, width, height, tile_size, max_gaussians_per_tile, exact_tile_test)
-    pg, pt = plan.pair_gaussian, plan.pair_tile
-    pair_coef = pair_log_alpha_coefficients(proj.means2d, proj.conics, proj.opacities, pg, pt, plan.tiles_x, tile_size)
-    pair_feat = torch.cat([proj.colors, proj.depths[:, None]], dim=-1)[pg]
     stats = {} if collect_stats else None
-    acc, t_final = _TileCompositeFunction.apply(
-        pair_coef, pair_feat, proj.opacities.detach()[pg], plan, chunk_size, tile_group, stats
-    )
+    if tile_group is None:
+        tile_group = _auto_tile_group(tile_size, chunk_size)
+    acc, t_final = _TileRasterFunction.apply(proj.packed, plan, chunk_size, tile_group, stats)
     acc_img = _tiles_to_image(acc, plan)
     t_img = _tiles_to_image(t_final, plan)
     alpha = 1.0 - t_img
@@ -633,7 +720,7 @@ def rasterize(
     sh_degree: int | None = None,
     tile_size: int = 16,
     chunk_size: int = 32,
-    tile_group: int = 64,
+    tile_group: int | None = None,
     max_gaussians_per_tile: int | None = 8192,
     exact_tile_test: bool = True,
     collect_stats: bool = False,
@@ -678,7 +765,7 @@ def rasterize(
     if not (float(K[0, 0]) > 0 and float(K[1, 1]) > 0):
         raise ValueError(f"K must have positive focal lengths, got fx={float(K[0, 0])} fy={float(K[1, 1])}")
     width, height = int(width), int(height)
-    if tile_size < 1 or chunk_size < 1 or tile_group < 1:
+    if tile_size < 1 or chunk_size < 1 or (tile_group is not None and tile_group < 1):
         raise ValueError("tile_size, chunk_size and tile_group must be >= 1")
     if backend == "auto":
         backend = "gsplat" if means.is_cuda and gsplat_available() else "torch"

@@ -63,6 +63,7 @@ TILINGS = [
     dict(),
     dict(tile_size=8, chunk_size=4, tile_group=2),
     dict(tile_size=4, chunk_size=3, tile_group=5, exact_tile_test=False),
+    dict(tile_size=4, chunk_size=3),  # one group of all tiles: exercises compaction after termination
 ]
 
 
@@ -131,7 +132,7 @@ def test_gaussians_all_off_image_give_background():
     for p in (means, opacities, colors):
         p.requires_grad_(True)
     rgb, depth, alpha, info = rasterize(means, quats, scales, opacities, colors, viewmat, K, WIDTH, HEIGHT)
-    assert float(alpha.max()) == 0.0
+    assert float(alpha.detach().max()) == 0.0
     (rgb.sum() + alpha.sum()).backward()
     assert float(means.grad.abs().max()) == 0.0
 

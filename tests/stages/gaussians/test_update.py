@@ -1,0 +1,90 @@
+"""update_gaussians on synthetic views: the loss drops, held-out PSNR rises, bad input does not crash."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import torch
+
+from scanfleet.stages.gaussians import GaussianMap, GaussianUpdateConfig, TrainingFrame, psnr, update_gaussians
+from scanfleet.stages.gaussians.frames import prepare_frame
+from scanfleet.stages.gaussians.update import LOG_COLUMNS, render_frame
+
+
+def _held_out_psnr(gmap, frame, cfg):
+    prepared = prepare_frame(frame)
+    with torch.no_grad():
+        rgb = render_frame(gmap, prepared, cfg)[0]
+    return psnr(rgb, prepared.rgb)
+
+
+def test_training_lowers_loss_and_raises_held_out_psnr(box_views):
+    train, held_out = box_views
+    seeded_only = update_gaussians(None, train, [], GaussianUpdateConfig(steps=0, seed_pixel_stride=2))[0]
+    cfg = GaussianUpdateConfig(steps=40, seed_pixel_stride=2)
+    gmap, rows = update_gaussians(None, train[:2], [], cfg)
+    first = _held_out_psnr(gmap, held_out, cfg)
+    gmap, rows2 = update_gaussians(gmap, train[2:], train[:2], cfg)
+    second = _held_out_psnr(gmap, held_out, cfg)
+    steps = [r for r in rows if r["kind"] == "step"]
+    assert np.mean([r["loss"] for r in steps[-5:]]) < 0.5 * np.mean([r["loss"] for r in steps[:5]])
+    assert all(set(r) == set(LOG_COLUMNS) for r in rows + rows2)
+    assert second > _held_out_psnr(seeded_only, held_out, cfg) + 3.0  # optimisation, not only seeding
+    assert second > first - 0.5 and second > 24.0
+    assert [r["kind"] for r in rows2][:2] == ["seed", "seed"] and rows2[-1]["kind"] == "prune"
+
+
+def test_seeding_only_where_the_map_does_not_explain_the_frame(box_views):
+    train, _ = box_views
+    cfg = GaussianUpdateConfig(steps=20, seed_pixel_stride=2)
+    gmap, _ = update_gaussians(None, train[:1], [], cfg)
+    n = len(gmap)
+    gmap, rows = update_gaussians(gmap, train[:1], [], cfg)  # the same frame again: little to add
+    assert rows[0]["n_added"] < 0.1 * n
+
+
+def test_nan_and_zero_depth_are_handled_with_warnings(box_views, caplog):
+    train, _ = box_views
+    frame = train[0]
+    depth = frame.depth.copy()
+    depth[:10] = np.nan
+    depth[10:20] = 0.0
+    bad = TrainingFrame(frame.rgb, depth, frame.pose, frame.K, frame_id=7)
+    with caplog.at_level(logging.WARNING):
+        gmap, rows = update_gaussians(None, [bad], [], GaussianUpdateConfig(steps=3, seed_pixel_stride=4))
+    assert "NaN" in caplog.text
+    assert len(gmap) > 0 and torch.isfinite(gmap.means).all()
+    # No seed lands in the invalid rows: every seed back-projects from a valid pixel.
+    assert rows[0]["n_added"] == int((depth[2::4, 2::4] > 0).sum())
+
+
+def test_empty_frames_and_no_gaussians_do_not_crash(box_views, caplog):
+    train, _ = box_views
+    frame = train[0]
+    empty = TrainingFrame(np.zeros((0, 0, 3), np.uint8), np.zeros((0, 0), np.float32), frame.pose, frame.K)
+    no_depth = TrainingFrame(frame.rgb, np.zeros_like(frame.depth), frame.pose, frame.K)
+    with caplog.at_level(logging.WARNING):
+        gmap, rows = update_gaussians(None, [empty], [], GaussianUpdateConfig(steps=2))
+        assert len(gmap) == 0 and rows == []
+        gmap, rows = update_gaussians(gmap, [no_depth], [], GaussianUpdateConfig(steps=2))
+        assert len(gmap) == 0
+        gmap, rows = update_gaussians(GaussianMap.empty(), [], [], GaussianUpdateConfig(steps=2))
+        assert len(gmap) == 0
+    assert "skipped" in caplog.text and "no Gaussians" in caplog.text and "no usable new frame" in caplog.text
+
+
+def test_gaussian_cap_is_respected(box_views, caplog):
+    train, _ = box_views
+    with caplog.at_level(logging.WARNING):
+        gmap, _ = update_gaussians(None, train, [], GaussianUpdateConfig(steps=1, seed_pixel_stride=2, max_gaussians=300))
+    assert len(gmap) <= 300
+    assert "cap" in caplog.text
+
+
+def test_downscaled_training_and_sh_degree(box_views):
+    train, held_out = box_views
+    cfg = GaussianUpdateConfig(steps=10, seed_pixel_stride=1, image_downscale=2, sh_degree=1)
+    gmap, rows = update_gaussians(None, train[:2], [], cfg)
+    assert gmap.sh_degree == 1 and gmap.sh_rest.shape[1:] == (3, 3)
+    assert rows[-1]["n_gaussians"] == len(gmap) > 0
