@@ -475,7 +475,7 @@ class Doorway:
         return np.array([(x0 + x1) / 2, (y0 + y1) / 2])
 
 
-@dataclass(eq=False)
+@dataclass(eq=False, repr=False)
 class Scene:
     """A procedural scene; every scene kind (see MeshScene) gives the same interface.
 
@@ -503,13 +503,17 @@ class Scene:
     solid_cylinders: np.ndarray | None = None  # (K, 5) cx cy r z0 z1
     footprint: np.ndarray | None = None  # (2, 3) min/max corner of the building's inside
 
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}(name={self.name!r}, seed={self.seed}, faces={self.n_faces}, "
+                f"instances={len(self.instances)}, rooms={len(self.rooms)})")
+
     # -- basic geometry ------------------------------------------------------------------------
     @property
     def n_faces(self) -> int:
         """Number of triangles."""
         return int(len(self.triangles))
 
-    @property
+    @cached_property
     def bounds(self) -> np.ndarray:
         """(2, 3) min and max corner of the mesh, metres."""
         return np.stack([self.vertices.min(axis=0), self.vertices.max(axis=0)]).astype(np.float64)
@@ -789,7 +793,7 @@ def label_sidecar(mesh_path) -> Path:
 # User meshes
 # ---------------------------------------------------------------------------------------------
 
-@dataclass(eq=False)
+@dataclass(eq=False, repr=False)
 class MeshScene(Scene):
     """A user's mesh as a scene; build it with ``MeshScene.from_file``.
 

@@ -146,8 +146,7 @@ def test_shading_is_lambertian_per_face(room, room_renderer):
     views = [room_renderer.render(viewpoint_to_pose(2.0, 1.5, 1.0, yaw, 0.0), INTR) for yaw in (-np.pi / 2, np.pi / 2)]
     means = [v.rgb.astype(float).mean() for v in views]
     assert abs(means[0] - means[1]) > 2.0
-    face = room_renderer.raycasting.cast_rays(
-        __import__("open3d").core.Tensor(room_renderer.rays(views[0].pose_c2w[None], INTR)))["primitive_ids"].numpy()
+    face = room_renderer.cast(room_renderer.rays(views[0].pose_c2w[None], INTR))["primitive_ids"]
     albedo = room.face_albedo[face[0]].astype(float)
     ratio = views[0].rgb.astype(float).sum(-1) / np.maximum(albedo.sum(-1), 1)
     assert ratio.std() < 0.01  # one shade for the whole (flat) wall
