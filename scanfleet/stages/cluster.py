@@ -3,7 +3,8 @@
 Tasks are clustered by K-means (Lloyd iterations, k-means++ seeding, best of `n_init` restarts)
 on their xy positions into K = min(robots, tasks) clusters; the clusters are matched one-to-one
 to robots by the Hungarian method (`scipy.optimize.linear_sum_assignment`) on the Euclidean distance
-from each robot to each cluster centroid. Every task goes to exactly one robot. With more robots
+from each robot to each cluster centroid. Every task goes to exactly one robot; given a
+reachability matrix, a task its robot cannot reach moves to the nearest robot that can. With more robots
 than tasks, the unmatched robots get no task (they stay idle this iteration); zero robots raise
 InputError. The paper's improved K-means (balanced loads) comes in a later issue.
 """
@@ -84,8 +85,14 @@ def match_clusters_to_robots(centroids: np.ndarray, robot_xy: np.ndarray) -> np.
     return robot_of
 
 
-def cluster_tasks(tasks: pa.Table, robot_states: np.ndarray, cfg: ClusterConfig) -> ClusterOutput:
-    """Assign every task (table with task_id, x, y) to one of the robots (R, 5 viewpoints); (assignment, timings)."""
+def cluster_tasks(tasks: pa.Table, robot_states: np.ndarray, cfg: ClusterConfig,
+                  reachable: np.ndarray | None = None) -> ClusterOutput:
+    """Assign every task (table with task_id, x, y) to one of the robots (R, 5 viewpoints); (assignment, timings).
+
+    `reachable` (N_tasks, R) bool, optional: which robot can reach which task (for example from the
+    ESDF's traversable components). A task whose matched robot cannot reach it goes to the nearest
+    robot that can; a task no robot reaches stays with its K-means robot (plan_paths drops it).
+    """
     t0 = time.perf_counter()
     robot_states = np.asarray(robot_states, float)
     if robot_states.size == 0:
@@ -101,7 +108,16 @@ def cluster_tasks(tasks: pa.Table, robot_states: np.ndarray, cfg: ClusterConfig)
     if k < n_robots:
         idle = sorted(set(range(n_robots)) - set(robot_of.tolist()))
         log.info("%d tasks for %d robots: robots %s get no task this iteration", len(xy), n_robots, idle)
+    robot_of_task = robot_of[labels]
+    if reachable is not None:
+        reachable = np.asarray(reachable, bool).reshape(len(xy), n_robots)
+        bad = ~reachable[np.arange(len(xy)), robot_of_task] & reachable.any(axis=1)
+        if bad.any():
+            dist = np.linalg.norm(xy[bad, None, :] - robot_states[None, :, :2], axis=2)
+            dist[~reachable[bad]] = np.inf
+            robot_of_task[bad] = dist.argmin(axis=1)
+            log.debug("%d tasks moved to a robot that can reach them", int(bad.sum()))
     table = make_planning_table("assignment", {
-        "task_id": tasks["task_id"].to_numpy(), "robot": robot_of[labels].astype(np.int32),
+        "task_id": tasks["task_id"].to_numpy(), "robot": robot_of_task.astype(np.int32),
         "cluster": labels.astype(np.int32)})
     return ClusterOutput(table, {"T_colla": time.perf_counter() - t0})

@@ -1,13 +1,17 @@
 """The 2D Euclidean signed distance field (ESDF) a ground robot plans on, from the occupancy grid.
 
 A column (x, y) of the grid is an obstacle when any occupied cell lies between
-`floor + obstacle_z_min` and `floor + robot_top`; it is unknown when its camera-height cell is
-unknown (and it is no obstacle). With `unknown_as_obstacle` (the default) unknown columns count as
+`floor + obstacle_z_min` and `floor + robot_top`; it is unknown when it is no obstacle and its
+camera-height cell is unknown, or none of its cells up to `floor + low_check_height` was ever
+observed (low furniture is only seen from a distance by a camera at 1 m; near a robot this check
+is waived, see `low_check_free_radius`). With `unknown_as_obstacle` (the default) unknown columns count as
 obstacles, so that paths and viewpoints stay in known free space. The distance is signed: positive
 outside obstacles (metres from the cell centre to the nearest obstacle cell centre), negative inside.
 Traversable cells have a distance of at least footprint radius + safety margin plus half a cell (the
-obstacle cell's own half width); reachable cells are the traversable ones connected (8-neighbours)
-to a robot.
+obstacle cell's own half width); reachable cells are the traversable ones 4-connected to a robot
+(4-connected components are exactly those of the 8-connected path graph that forbids corner cutting).
+Unknown columns within footprint + margin + one cell of a robot count as free (a robot stands in
+free space), so a robot that has seen little around itself can still leave its spot.
 """
 
 from __future__ import annotations
@@ -24,7 +28,6 @@ from scanfleet.stages.planning_config import EsdfConfig
 
 log = logging.getLogger(__name__)
 
-_EIGHT = np.ones((3, 3), bool)
 
 
 @dataclass
@@ -41,6 +44,7 @@ class Esdf:
     clearance: float
     traversable: np.ndarray
     reachable: np.ndarray
+    component: np.ndarray | None = None  # (nx, ny) int32 label of each traversable cell's 4-connected component (the grid graph forbids corner cutting, so these are its components), 0 elsewhere
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -119,9 +123,21 @@ def compute_esdf(
     obstacle = occupied_band.any(axis=2)
     cam_known = grid.observed[:, :, k_cam]
     unknown = ~cam_known & ~obstacle
+    res = grid.resolution
+    clearance = robot_cfg.footprint_radius + cfg.safety_margin
+    low_unseen = np.zeros_like(unknown)
+    if cfg.low_check_height > cfg.obstacle_z_min:
+        z = grid.origin[2] + (np.arange(grid.shape[2]) + 0.5) * res - cfg.floor_z
+        low = np.flatnonzero((z >= cfg.obstacle_z_min - 1e-9) & (z <= cfg.low_check_height + 1e-9))
+        if len(low):
+            low_unseen = ~grid.observed[:, :, low[0]:low[-1] + 1].any(axis=2) & ~obstacle & ~unknown
+    if robot_positions is not None and cfg.robots_clear_unknown and len(robot_positions):
+        xy = np.asarray(robot_positions, float)[:, :2]
+        unknown &= ~_discs(grid.origin[:2], res, unknown.shape, xy, clearance + res)
+        low_unseen &= ~_discs(grid.origin[:2], res, unknown.shape, xy, cfg.low_check_free_radius)
+    unknown |= low_unseen
     free = cam_known & ~obstacle
     blocked = obstacle | unknown if cfg.unknown_as_obstacle else obstacle
-    res = grid.resolution
     if blocked.all():
         distance = np.full(blocked.shape, -np.inf, np.float32)
     elif not blocked.any():
@@ -130,14 +146,29 @@ def compute_esdf(
         outside = ndimage.distance_transform_edt(~blocked, sampling=res)
         inside = ndimage.distance_transform_edt(blocked, sampling=res)
         distance = (outside - inside).astype(np.float32)
-    clearance = robot_cfg.footprint_radius + cfg.safety_margin
     traversable = distance >= clearance + 0.5 * res - 1e-6
     esdf = Esdf(origin=grid.origin[:2].copy(), resolution=res, camera_z=cfg.floor_z + robot_cfg.camera_height,
                 obstacle=obstacle, unknown=unknown, free=free, distance=distance, clearance=clearance,
-                traversable=traversable, reachable=traversable.copy())
+                traversable=traversable, reachable=traversable.copy(),
+                component=ndimage.label(traversable)[0].astype(np.int32))
     if robot_positions is not None:
         esdf.reachable = reachable_from(esdf, robot_positions)
     return esdf
+
+
+def _discs(origin: np.ndarray, res: float, shape: tuple[int, int], centres: np.ndarray, radius: float) -> np.ndarray:
+    """(nx, ny) bool: cells whose centres lie within radius (m) of any of the centres (N, 2)."""
+    out = np.zeros(shape, bool)
+    r = int(np.ceil(radius / res)) + 1
+    for cx, cy in centres:
+        i, j = int(np.floor((cx - origin[0]) / res)), int(np.floor((cy - origin[1]) / res))
+        i0, i1, j0, j1 = max(i - r, 0), min(i + r + 1, shape[0]), max(j - r, 0), min(j + r + 1, shape[1])
+        if i0 >= i1 or j0 >= j1:
+            continue
+        xs = origin[0] + (np.arange(i0, i1) + 0.5) * res - cx
+        ys = origin[1] + (np.arange(j0, j1) + 0.5) * res - cy
+        out[i0:i1, j0:j1] |= xs[:, None] ** 2 + ys[None, :] ** 2 <= radius ** 2
+    return out
 
 
 def nearest_traversable(esdf: Esdf, xy: np.ndarray, max_distance: float, mask: np.ndarray | None = None) -> np.ndarray:
@@ -163,12 +194,24 @@ def nearest_traversable(esdf: Esdf, xy: np.ndarray, max_distance: float, mask: n
     return out
 
 
+def components_at(esdf: Esdf, positions: np.ndarray, snap_distance: float = 1.0) -> np.ndarray:
+    """(N,) traversable-component label at each position (N, 2+) after snapping within snap_distance; 0 = none."""
+    labels = esdf.component if esdf.component is not None else ndimage.label(esdf.traversable)[0]
+    positions = np.asarray(positions, float)
+    if not len(positions):
+        return np.zeros(0, np.int32)
+    cells = nearest_traversable(esdf, positions.reshape(len(positions), -1), snap_distance)
+    out = np.zeros(len(cells), np.int32)
+    ok = cells[:, 0] >= 0
+    out[ok] = labels[cells[ok, 0], cells[ok, 1]]
+    return out
+
+
 def reachable_from(esdf: Esdf, positions: np.ndarray, snap_distance: float = 1.0) -> np.ndarray:
-    """(nx, ny) bool: traversable cells 8-connected to any of the positions (N, 2+) (each snapped within snap_distance)."""
-    labels, _ = ndimage.label(esdf.traversable, structure=_EIGHT)
-    seeds = nearest_traversable(esdf, np.asarray(positions, float).reshape(len(positions), -1), snap_distance)
-    ids = {int(labels[i, j]) for i, j in seeds if i >= 0 and labels[i, j] > 0}
+    """(nx, ny) bool: traversable cells 4-connected to any of the positions (N, 2+) (each snapped within snap_distance)."""
+    labels = esdf.component if esdf.component is not None else ndimage.label(esdf.traversable)[0]
+    ids = sorted({int(i) for i in components_at(esdf, positions, snap_distance) if i > 0})
     if not ids:
         log.warning("no robot is on or near a traversable cell; nothing is reachable")
         return np.zeros_like(esdf.traversable)
-    return np.isin(labels, sorted(ids))
+    return np.isin(labels, ids)

@@ -6,6 +6,10 @@ neighbours, restricted to the height band [floor + z_min, floor + z_max] the cam
 smaller than `min_cluster_size` are ignored, and a group is split in two along its first principal
 axis (in xy) while its extent along that axis exceeds `split_width`.
 
+Cells whose cluster's viewpoint was reached `max_visits` times without them being cleared are
+dropped from the clusters (`record_visits`), so that exploration ends instead of revisiting
+frontiers no view can clear.
+
 Incremental update (the FUEL scheme): frontier flags are recomputed only inside `grid.changed_box`
 grown by `update_margin_cells`; a cluster is rebuilt only when one of its cells stopped being a
 frontier or a new frontier cell touches it, so every other cluster keeps its id (and the viewpoint
@@ -62,11 +66,13 @@ class FrontierState:
     k_range: tuple[int, int]  # inclusive z-layer band of frontier cells
     mask: np.ndarray
     label: np.ndarray  # int32 cluster id per cell, -1 for none
+    visits: np.ndarray | None = None  # uint8 per cell: times a viewpoint of its cluster was reached (record_visits)
     clusters: dict[int, FrontierCluster] = field(default_factory=dict)
     next_id: int = 0
     new_ids: list[int] = field(default_factory=list)  # clusters made by the last update
     removed_ids: list[int] = field(default_factory=list)  # clusters removed by the last update
     update_s: float = 0.0  # wall time of the last update
+    pending: set[int] = field(default_factory=set)  # clusters to rebuild at the next update (visited)
 
     def matches(self, grid: OccupancyGrid) -> bool:
         """Whether this state was built for a grid of the same geometry."""
@@ -153,26 +159,30 @@ def update_frontiers(grid: OccupancyGrid, state: FrontierState | None, cfg: Fron
     k_lo, k_hi = frontier_band(grid, cfg, floor_z)
     rebuild = full or state is None or not state.matches(grid) or state.k_range != (k_lo, k_hi)
     if rebuild:
+        old_visits = state.visits if state is not None and state.matches(grid) else None
         state = FrontierState(shape=grid.shape, origin=grid.origin.copy(), resolution=grid.resolution,
                               k_range=(k_lo, k_hi), mask=np.zeros(grid.shape, bool),
                               label=np.full(grid.shape, -1, np.int32),
+                              visits=old_visits if old_visits is not None else np.zeros(grid.shape, np.uint8),
                               next_id=0 if state is None else state.next_id)
         lo = np.array([0, 0, k_lo])
         hi = np.array([grid.shape[0] - 1, grid.shape[1] - 1, k_hi])
     else:
         assert state is not None
-        if grid.changed_box is None:
+        if state.visits is None:
+            state.visits = np.zeros(grid.shape, np.uint8)
+        pending = [state.clusters[c] for c in state.pending if c in state.clusters]
+        m = cfg.update_margin_cells
+        if grid.changed_box is not None:
+            lo = np.maximum(np.asarray(grid.changed_box[0]) - m, [0, 0, k_lo])
+            hi = np.minimum(np.asarray(grid.changed_box[1]) + m, [grid.shape[0] - 1, grid.shape[1] - 1, k_hi])
+        elif pending:
+            lo = np.min([c.box_min for c in pending], axis=0)
+            hi = np.max([c.box_max for c in pending], axis=0)
+        else:
             state.new_ids, state.removed_ids = [], []
             state.update_s = time.perf_counter() - t0
             return state
-        m = cfg.update_margin_cells
-        lo = np.maximum(np.asarray(grid.changed_box[0]) - m, [0, 0, k_lo])
-        hi = np.minimum(np.asarray(grid.changed_box[1]) + m, [grid.shape[0] - 1, grid.shape[1] - 1, k_hi])
-    state.new_ids, state.removed_ids = [], []
-    if k_hi < k_lo or np.any(hi < lo):
-        state.update_s = time.perf_counter() - t0
-        return state
-
     sl = tuple(slice(int(a), int(b) + 1) for a, b in zip(lo, hi))
     new_flags = frontier_flags(grid, lo, hi, cfg.unknown_connectivity)
     old_flags = state.mask[sl]
@@ -187,6 +197,8 @@ def update_frontiers(grid: OccupancyGrid, state: FrontierState | None, cfg: Fron
         near = (on_cells[:, None, :] + _OFFSETS26[None, :, :]).reshape(-1, 3)
         near = np.clip(near, 0, np.array(grid.shape) - 1)
         affected |= set(np.unique(state.label[near[:, 0], near[:, 1], near[:, 2]]).tolist())
+    affected |= {c for c in state.pending if c in state.clusters}
+    state.pending = set()
     affected.discard(-1)
 
     region_lo, region_hi = lo.copy(), hi.copy()
@@ -199,6 +211,8 @@ def update_frontiers(grid: OccupancyGrid, state: FrontierState | None, cfg: Fron
 
     rsl = tuple(slice(int(a), int(b) + 1) for a, b in zip(region_lo, region_hi))
     domain = state.mask[rsl] & (state.label[rsl] < 0)
+    if cfg.max_visits:
+        domain &= state.visits[rsl] < cfg.max_visits
     labels, n = ndimage.label(domain, structure=_STRUCT26)
     if n:
         for group in _group_labels(labels, region_lo):
@@ -216,6 +230,23 @@ def update_frontiers(grid: OccupancyGrid, state: FrontierState | None, cfg: Fron
     log.debug("frontiers: %d cells, %d clusters (%d new, %d removed) in %.1f ms", state.n_cells,
               len(state.clusters), len(state.new_ids), len(state.removed_ids), 1e3 * state.update_s)
     return state
+
+
+def record_visits(state: FrontierState, cluster_ids) -> None:
+    """Count one visit on every cell of each cluster whose viewpoint a robot reached; rebuilt at the next update.
+
+    Cells that stay frontiers through `FrontierConfig.max_visits` visits leave the clusters (their
+    unknown neighbours are out of every view's reach, for example inside furniture).
+    """
+    if state.visits is None:
+        state.visits = np.zeros(state.shape, np.uint8)
+    for cid in cluster_ids:
+        cluster = state.clusters.get(int(cid))
+        if cluster is None:
+            continue
+        idx = tuple(cluster.cells.T)
+        state.visits[idx] = np.minimum(state.visits[idx].astype(np.int32) + 1, 255).astype(np.uint8)
+        state.pending.add(int(cid))
 
 
 def frontiers_table(state: FrontierState) -> pa.Table:

@@ -29,6 +29,7 @@ from typing import NamedTuple
 
 import numpy as np
 import pyarrow as pa
+from ortools.constraint_solver import pywrapcp, routing_enums_pb2  # imported here: the first import takes ~0.15 s
 from scipy import sparse
 from scipy.sparse import csgraph
 
@@ -109,8 +110,6 @@ def solve_held_karp(C: np.ndarray) -> np.ndarray:
 
 def solve_ortools(C: np.ndarray, time_limit_s: float = 0.05) -> np.ndarray:
     """Open-path ATSP order (n,) by OR-tools routing (first solution, then guided local search for time_limit_s)."""
-    from ortools.constraint_solver import pywrapcp, routing_enums_pb2
-
     C = _finite(C)
     n1 = len(C)
     if n1 <= 2:
@@ -392,7 +391,7 @@ TRAJECTORY_BACKENDS: dict[str, TrajectoryBackend] = {"polyline": polyline_backen
 # ---------------------------------------------------------------------------------------------
 
 class PathPlan(NamedTuple):
-    """Tours, trajectories, next views (schema `viewpoints`), new robot states (R, 5), per-robot length (m) and duration (s), timings."""
+    """Tours, trajectories, next views (schema `viewpoints`), new robot states (R, 5), per-robot length (m) and duration (s), timings, task ids reached."""
 
     tours: pa.Table
     trajectories: pa.Table
@@ -401,6 +400,7 @@ class PathPlan(NamedTuple):
     path_length_m: np.ndarray
     duration_s: np.ndarray
     timings: dict
+    tasks_reached: list[int]
 
 
 @dataclass
@@ -534,7 +534,7 @@ def plan_paths(esdf: Esdf, robot_states: np.ndarray, tasks: pa.Table, assignment
     if bad_robots:
         raise InputError(f"the assignment names robots {bad_robots} but there are {n_robots} robot states")
 
-    tour_cols = {k: [] for k in ("robot", "order", "task_id", "cost_s", "length_m", "status")}
+    tour_cols = {k: [] for k in ("robot", "order", "task_id", "cost_s", "length_m", "status", "reached")}
     traj_cols = {k: [] for k in ("robot", "t_s", "x", "y", "z", "yaw", "pitch")}
     view_cols = {k: [] for k in ("robot", "order", "time_ns", "x", "y", "z", "yaw", "pitch")}
     new_states = robot_states.copy()
@@ -542,6 +542,7 @@ def plan_paths(esdf: Esdf, robot_states: np.ndarray, tasks: pa.Table, assignment
     durations = np.zeros(n_robots)
     t_sr: list[float] = []
     solvers: list[str] = []
+    reached: list[int] = []
     for r in range(n_robots):
         t0 = time.perf_counter()
         ids = a_task[a_robot == r]
@@ -550,11 +551,13 @@ def plan_paths(esdf: Esdf, robot_states: np.ndarray, tasks: pa.Table, assignment
         traj = backend(robot_states[r], tour.legs, model, cfg) if tour.legs else None
         t_sr.append(time.perf_counter() - t0)
         solvers.append(tour.solver)
+        reached_r = set(traj.tasks_reached) if traj is not None else set()
+        reached.extend(traj.tasks_reached if traj is not None else [])
         for o, (tid, c, le) in enumerate(zip(tour.order, tour.cost_s, tour.length_m)):
-            for k, v in zip(tour_cols, (r, o, tid, c, le, "planned")):
+            for k, v in zip(tour_cols, (r, o, tid, c, le, "planned", tid in reached_r)):
                 tour_cols[k].append(v)
         for tid in tour.dropped:
-            for k, v in zip(tour_cols, (r, -1, tid, float("nan"), float("nan"), "unreachable")):
+            for k, v in zip(tour_cols, (r, -1, tid, float("nan"), float("nan"), "unreachable", False)):
                 tour_cols[k].append(v)
         if traj is None:
             continue
@@ -571,7 +574,7 @@ def plan_paths(esdf: Esdf, robot_states: np.ndarray, tasks: pa.Table, assignment
     trajectories = make_planning_table("trajectories", traj_cols) if traj_cols["robot"] else empty_planning_table("trajectories")
     next_views = make_table("viewpoints", view_cols) if view_cols["robot"] else empty_table("viewpoints")
     timings = {"T_sr": t_sr, "graph_s": graph_s, "solvers": solvers, "total_s": time.perf_counter() - t_start}
-    return PathPlan(tours, trajectories, next_views, new_states, lengths, durations, timings)
+    return PathPlan(tours, trajectories, next_views, new_states, lengths, durations, timings, reached)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -599,8 +602,8 @@ def plan_iteration(grid, frontier_state, robot_states: np.ndarray, planning, rob
     grid graph build is `paths_shared_s`).
     """
     from scanfleet.stages.cluster import cluster_tasks
-    from scanfleet.stages.esdf import compute_esdf
-    from scanfleet.stages.frontiers import update_frontiers
+    from scanfleet.stages.esdf import components_at, compute_esdf
+    from scanfleet.stages.frontiers import record_visits, update_frontiers
     from scanfleet.stages.tasks import generate_tasks
 
     robot_states = np.asarray(robot_states, float).reshape(-1, 5)
@@ -611,9 +614,16 @@ def plan_iteration(grid, frontier_state, robot_states: np.ndarray, planning, rob
     t2 = time.perf_counter()
     task_out = generate_tasks(grid, frontier_state, esdf, planning.tasks, robot_cfg, sensor)
     t3 = time.perf_counter()
-    cluster_out = cluster_tasks(task_out.tasks, robot_states, planning.cluster)
+    reachable = None
+    if task_out.tasks.num_rows:
+        task_xy = np.stack([task_out.tasks["x"].to_numpy(), task_out.tasks["y"].to_numpy()], axis=1)
+        task_comp = components_at(esdf, task_xy, planning.paths.snap_radius)
+        robot_comp = components_at(esdf, robot_states[:, :2], planning.paths.snap_radius)
+        reachable = (task_comp[:, None] == robot_comp[None, :]) & (task_comp[:, None] > 0)
+    cluster_out = cluster_tasks(task_out.tasks, robot_states, planning.cluster, reachable)
     t4 = time.perf_counter()
     plan = plan_paths(esdf, robot_states, task_out.tasks, cluster_out.assignment, planning.paths, robot_cfg, start_time_s)
+    record_visits(frontier_state, plan.tasks_reached)  # exploration task ids are cluster ids
     timings = {"T_task": t3 - t0, "T_colla": t4 - t3, "T_sr": list(plan.timings["T_sr"]),
                "paths_shared_s": plan.timings["graph_s"], "esdf_s": t1 - t0, "frontiers_s": t2 - t1,
                "viewpoints_s": t3 - t2, "clusters_evaluated": task_out.timings["clusters_evaluated"],

@@ -35,6 +35,8 @@ class FrontierConfig:
     """A cluster is split in two along its first principal axis (xy) while its extent along it is larger (m)."""
     update_margin_cells: int = 2
     """Cells added around the grid's changed box before frontiers are recomputed inside it."""
+    max_visits: int = 2
+    """Frontier cells stop counting once robots reached a viewpoint of their cluster this many times and they stayed frontiers (cells next to unknown space no view reaches); 0 keeps them forever."""
 
     def validate(self) -> None:
         _require(self.z_max > self.z_min, "frontiers.z_max must be above frontiers.z_min")
@@ -42,6 +44,7 @@ class FrontierConfig:
         _require(self.min_cluster_size >= 1, "frontiers.min_cluster_size must be at least 1")
         _require(self.split_width > 0.1, "frontiers.split_width must be above 0.1 m")
         _require(self.update_margin_cells >= 1, "frontiers.update_margin_cells must be at least 1")
+        _require(0 <= self.max_visits <= 255, "frontiers.max_visits must be in [0, 255]")
 
 
 @dataclass(frozen=True)
@@ -58,10 +61,17 @@ class EsdfConfig:
     """Treat columns whose camera-height cell is unknown as obstacles for planning (safe: paths stay in known space)."""
     safety_margin: float = 0.05
     """Clearance kept on top of the footprint radius (m): traversable cells have ESDF >= footprint + margin."""
+    robots_clear_unknown: bool = True
+    """Unknown columns within footprint + margin + one cell of a robot count as free: a robot stands in free space."""
+    low_check_height: float = 0.6
+    """A column also counts as unknown until one of its cells from obstacle_z_min up to this height (m above the floor) was observed, so that low furniture the camera has not seen yet is not driven into; 0 turns the check off."""
+    low_check_free_radius: float = 0.8
+    """... except within this distance (m) of a robot: a camera at 1 m with a 30 degree half field of view cannot see that low close to itself."""
 
     def validate(self) -> None:
         _require(self.robot_top > self.obstacle_z_min >= 0, "esdf.robot_top must be above esdf.obstacle_z_min >= 0")
         _require(self.safety_margin >= 0, "esdf.safety_margin must be non-negative")
+        _require(self.low_check_height >= 0 and self.low_check_free_radius >= 0, "esdf.low_check_height and esdf.low_check_free_radius must be non-negative")
 
 
 @dataclass(frozen=True)

@@ -60,6 +60,7 @@ TOURS = _schema(
         _f("cost_s", pa.float64(), "s", doc="t_lb of the leg from the previous node (robot or task); NaN when dropped"),
         _f("length_m", pa.float64(), "m", doc="path length of that leg (A* on the grid, straight when free); NaN when dropped"),
         _f("status", pa.string(), doc="'planned' or 'unreachable' (dropped, with a warning)"),
+        _f("reached", pa.bool_(), doc="whether the executed path of this iteration reaches the task"),
     ],
     "per robot the order of its tasks (open ATSP from the robot's pose)",
 )
@@ -103,10 +104,7 @@ def make_planning_table(artifact: str, columns: dict[str, Any], metadata: dict[s
         raise StoreError(f"artifact {artifact!r}: missing columns {missing}, unexpected columns {extra}")
     arrays = []
     for f in schema:
-        values = columns[f.name]
-        if isinstance(values, np.ndarray) and pa.types.is_primitive(f.type):
-            values = values.astype(f.type.to_pandas_dtype(), copy=False)
-        arrays.append(pa.array(values, type=f.type))
+        arrays.append(pa.array(columns[f.name], type=f.type))  # numpy arrays are cast (safely) to the field type
     meta = dict(schema.metadata or {})
     meta.update({k.encode(): v.encode() for k, v in (metadata or {}).items()})
     return pa.Table.from_arrays(arrays, schema=schema.with_metadata(meta))

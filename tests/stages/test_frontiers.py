@@ -125,3 +125,25 @@ def test_incremental_update_matches_a_full_recompute_and_keeps_untouched_cluster
     grid.changed_box = None
     again = update_frontiers(grid, state, cfg)
     assert again.new_ids == [] and again.removed_ids == []
+
+
+def test_frontiers_that_stay_after_repeated_visits_are_dropped():
+    from scanfleet.stages.frontiers import record_visits
+
+    states = np.full((30, 20, 20), FREE, np.int8)
+    states[10:13, 8:11, 5:8] = UNKNOWN  # never observed, whatever the robots do
+    grid = grid_from_states(states)
+    cfg = FrontierConfig(min_cluster_size=5, max_visits=2)
+    state = update_frontiers(grid, None, cfg)
+    (first,) = state.clusters
+    cells = frozenset(map(tuple, state.clusters[first].cells))
+    record_visits(state, [first, 999])  # unknown ids are ignored
+    grid.changed_box = None  # nothing observed
+    state = update_frontiers(grid, state, cfg)
+    (second,) = state.clusters  # rebuilt once, same cells, new id
+    assert second != first and frozenset(map(tuple, state.clusters[second].cells)) == cells
+    record_visits(state, [second])
+    state = update_frontiers(grid, state, cfg)
+    assert not state.clusters and state.n_cells == len(cells)  # still frontier cells, but no longer clustered
+    state = update_frontiers(grid, state, FrontierConfig(min_cluster_size=5, max_visits=0), full=True)
+    assert len(state.clusters) == 1  # max_visits=0 keeps them
