@@ -258,8 +258,8 @@ class RunConfig:
         return self
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain nested dict (JSON-ready)."""
-        return dataclasses.asdict(self)
+        """Plain nested dict, exactly as it reads back from JSON (tuples become lists)."""
+        return json.loads(json.dumps(dataclasses.asdict(self)))
 
     def section_json(self, name: str) -> str:
         """Canonical JSON of one section, used in stage cache keys."""
