@@ -16,6 +16,10 @@ backend moves at v_max along it while yaw and pitch turn toward the next task's 
 limits (the robot waits at a task until both are reached), and takes a view every `sample_dt`
 seconds (and at each task reached), until the executed length reaches `l_exec` or the tour ends.
 A B-spline backend can register itself in TRAJECTORY_BACKENDS with the same signature.
+
+`plan_iteration` chains the stages of one iteration of the exploration baseline (ESDF, frontiers,
+tasks, assignment, paths) with the paper's timings T_task, T_colla and T_sr, and counts the visits
+of the tasks reached (`record_visits`) so that frontiers no view clears stop drawing robots.
 """
 
 from __future__ import annotations
@@ -49,10 +53,11 @@ log = logging.getLogger(__name__)
 # ---------------------------------------------------------------------------------------------
 # All solvers take a cost matrix C (n + 1, n + 1) in seconds (C[i, j] from node i to node j;
 # column 0 is ignored: the path does not return to the robot) and return the order of nodes 1..n.
-# Measured on this machine (2 cores), random instances with t_lb-like costs, bench/bench_planner.py
-# --atsp: Held-Karp 1 ms (10 tasks), 7 ms (12), 14 ms (13), 32 ms (14); OR-tools first solution
-# plus local search 5-14 ms at 10-20 tasks (within 1 % of Held-Karp / 2 s of guided local search),
-# 30-80 ms at 30-40 tasks (within 1-3 %).
+# Measured on this machine (2 cores) by `bench/bench_planner.py --atsp` (random t_lb instances, worst
+# of 3 against the exact / a 2 s guided-local-search reference): Held-Karp 1 ms at 10 tasks, 6 ms at
+# 12, 19 ms at 13, 77 ms at 14; OR-tools first solution + local search (the default, deterministic)
+# 2-8 ms and within 4 % at 13-20 tasks, 14 ms and within 7 % at 30-40; 50 ms of guided local search
+# reaches the reference at 15-20 tasks but makes runs depend on wall time. Most tours have <= 12 tasks.
 
 _BIG = 1e9  # stands in for infinite costs inside the solvers
 
@@ -198,9 +203,11 @@ def solve_elkai(C: np.ndarray) -> np.ndarray:
         return np.arange(1, n1)
     M = C.copy()
     M[:, 0] = 0.0  # closing edge back to the start is free: an open path
-    tour = elkai.DistanceMatrix(np.round(M * 1000).astype(int).tolist()).solve_tsp(runs=1)
-    tour = [t for t in tour if t != 0] if tour[0] == 0 else tour
-    return np.array(tour[: n1 - 1], int)
+    tour = [int(t) for t in elkai.DistanceMatrix(np.round(M * 1000).astype(int).tolist()).solve_tsp(runs=1)]
+    if tour[-1] == tour[0]:
+        tour = tour[:-1]  # a closed tour lists its first node again at the end
+    k = tour.index(0)
+    return np.array(tour[k + 1:] + tour[:k], int)
 
 
 SOLVERS = {"held_karp": solve_held_karp, "ortools": solve_ortools, "greedy": solve_greedy, "elkai": solve_elkai}

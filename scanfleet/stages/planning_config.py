@@ -129,7 +129,7 @@ class PathConfig:
     held_karp_max_tasks: int = 12
     """Largest tour solved exactly by dynamic programming under solver='auto'."""
     ortools_time_limit_s: float = 0.0
-    """Guided local search time of the OR-tools solver per tour (s); 0: first solution plus plain local search to a local optimum."""
+    """Guided local search time of the OR-tools solver per tour (s); 0 (default): first solution plus plain local search to a local optimum, which is deterministic (a time limit makes tours depend on the machine's speed)."""
     l_exec: float = 6.0
     """Executed path length per robot and iteration (m), the paper's L_exec."""
     sample_dt: float = 0.4

@@ -84,6 +84,16 @@ class FleetState:
         self.path_length_m = self.path_length_m + np.asarray(length_m, float)
 
 
+def start_viewpoints(xy_yaw: np.ndarray, robot_cfg: RobotConfig, floor_z: float = 0.0) -> np.ndarray:
+    """(R, 5) start viewpoints from (R, 3) x, y, yaw (as `Scene.start_poses` gives): camera height, pitch 0."""
+    xy_yaw = np.asarray(xy_yaw, dtype=np.float64).reshape(-1, 3)
+    out = np.zeros((len(xy_yaw), 5))
+    out[:, :2] = xy_yaw[:, :2]
+    out[:, 2] = floor_z + robot_cfg.camera_height
+    out[:, 3] = wrap_angle(xy_yaw[:, 2])
+    return out
+
+
 def validate_start_poses(
     starts: np.ndarray,
     bounds_min: np.ndarray,

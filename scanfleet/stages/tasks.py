@@ -5,8 +5,10 @@ steps) at camera height. A candidate is valid when its cell is reachable on the 
 clearance >= footprint radius + margin from obstacles and from unknown space, connected to a robot).
 Each valid candidate looks at the cluster centre (yaw) with pitch 0, or with the pitch among the
 allowed steps that sees most (`use_pitch`, variant V2). Its gain is the number of the cluster's
-frontier cells inside the camera frustum (depth within [min_range, gain_range]) whose ray from the
-camera crosses no occupied cell. The best candidate becomes the cluster's task when its gain is at
+frontier cells inside the camera frustum (depth >= min_range, distance <= gain_range) whose ray from
+the camera crosses no occupied cell, counted on at most `max_gain_cells` evenly subsampled cells and
+scaled to the cluster's size. All clusters are scored in one batched branch and bound (the
+frustum-only count bounds the gain, so most candidates need no ray cast). The best candidate becomes the cluster's task when its gain is at
 least `min_gain`. The result is cached on the cluster and reused while the cluster is unchanged and
 the same candidates are valid.
 """
@@ -188,7 +190,11 @@ def evaluate_cluster(cluster: FrontierCluster, candidates: np.ndarray, grid: Occ
 
 def generate_tasks(grid: OccupancyGrid, frontiers: FrontierState, esdf: Esdf, cfg: ExplorationTaskConfig,
                    robot_cfg: RobotConfig, sensor: SensorConfig) -> TaskOutput:
-    """Exploration tasks (one per frontier cluster with a useful viewpoint) and the frontier cells, with timings."""
+    """Exploration tasks (one per frontier cluster with a useful viewpoint) and the frontier cells, with timings.
+
+    Each cluster's best viewpoint is cached on it (the FrontierState is updated in place) and
+    reused while the cluster and its set of valid candidates are unchanged.
+    """
     t0 = time.perf_counter()
     occupied_flat = (grid.observed & (grid.log_odds > grid.cfg.occupied_threshold)).reshape(-1)
     pitches = pitch_options(cfg, robot_cfg)

@@ -18,7 +18,9 @@ from scanfleet.geometry import viewpoint_to_pose
 from scanfleet.stages.occupancy import OccupancyGrid, update_occupancy
 from scanfleet.stages.paths import plan_iteration
 from scanfleet.stages.planning_config import EsdfConfig, PlanningConfig
-from scanfleet.stages.robots import FleetState, footprint_probe_points, spin_viewpoints, validate_start_poses
+from scanfleet.stages.robots import (
+    FleetState, footprint_probe_points, spin_viewpoints, start_viewpoints, validate_start_poses,
+)
 
 scenes = pytest.importorskip("scanfleet.datasets.scenes")
 renderer_module = pytest.importorskip("scanfleet.datasets.renderer")
@@ -66,8 +68,7 @@ def run_exploration(scene_name: str, n_robots: int, sensor: SensorConfig, budget
     planning = PlanningConfig(esdf=EsdfConfig(floor_z=scene.floor_z))
     grid = OccupancyGrid.for_bounds(scene.bounds[0], scene.bounds[1], OccupancyConfig())
     gt = GroundTruth(scene)
-    xy_yaw = scene.start_poses(n_robots)
-    starts = np.array([[x, y, scene.floor_z + robot.camera_height, yaw, 0.0] for x, y, yaw in xy_yaw])
+    starts = start_viewpoints(scene.start_poses(n_robots), robot, scene.floor_z)
     validate_start_poses(starts, scene.bounds[0], scene.bounds[1], robot, gt.is_free, floor_z=scene.floor_z)
     target = reachable_free_space(scene, grid, starts, robot)
     fleet = FleetState(starts)

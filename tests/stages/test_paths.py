@@ -212,3 +212,23 @@ def test_a_robot_a_little_off_the_traversable_map_is_snapped_back():
     views = view_array(plan.next_views)
     assert np.allclose(views[-1, :2], [3.0, 3.0])
     assert esdf.lookup(esdf.traversable, views[1:, :2]).all()
+
+
+def test_elkai_adapter_rotates_the_closed_tour_to_start_at_the_robot(monkeypatch):
+    import sys
+    import types
+
+    from scanfleet.stages.paths import solve_elkai
+
+    class FakeMatrix:
+        def __init__(self, rows):
+            self.rows = rows
+
+        def solve_tsp(self, runs=1):
+            return [2, 0, 3, 1, 2]  # a closed tour that does not start at node 0
+
+    monkeypatch.setitem(sys.modules, "elkai", types.SimpleNamespace(DistanceMatrix=FakeMatrix))
+    assert solve_elkai(random_costs(3, 0)).tolist() == [3, 1, 2]
+    monkeypatch.setitem(sys.modules, "elkai", None)  # not installed
+    with pytest.raises(ConfigError, match="elkai"):
+        solve_elkai(random_costs(3, 0))

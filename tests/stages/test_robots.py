@@ -5,7 +5,9 @@ import pytest
 
 from scanfleet.config import RobotConfig
 from scanfleet.errors import InputError
-from scanfleet.stages.robots import FleetState, RobotModel, footprint_probe_points, spin_viewpoints, validate_start_poses
+from scanfleet.stages.robots import (
+    FleetState, RobotModel, footprint_probe_points, spin_viewpoints, start_viewpoints, validate_start_poses,
+)
 
 ROBOT = RobotConfig()
 LO, HI = np.array([0.0, 0.0, 0.0]), np.array([6.0, 4.0, 2.6])
@@ -26,7 +28,8 @@ def test_model_converts_degrees_to_radians():
 
 
 def test_good_start_poses_pass():
-    starts = np.array([[1.0, 1.0, 1.0, 0.0, 0.0], [5.0, 3.0, 1.0, np.pi, 0.0]])
+    starts = start_viewpoints(np.array([[1.0, 1.0, 0.0], [5.0, 3.0, -np.pi]]), ROBOT)
+    np.testing.assert_allclose(starts, [[1.0, 1.0, 1.0, 0.0, 0.0], [5.0, 3.0, 1.0, -np.pi, 0.0]])
     np.testing.assert_array_equal(validate_start_poses(starts, LO, HI, ROBOT, free_outside_box), starts)
 
 
