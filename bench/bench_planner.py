@@ -34,7 +34,7 @@ def run_loop(scene_name: str, n_robots: int, width: int, height: int, budget: in
     from scanfleet.geometry import viewpoint_to_pose
     from scanfleet.stages.occupancy import OccupancyGrid, update_occupancy
     from scanfleet.stages.paths import plan_iteration
-    from scanfleet.stages.planning_config import EsdfConfig, PlanningConfig
+    from scanfleet.config import EsdfConfig, PlanningConfig
     from scanfleet.stages.robots import FleetState, validate_start_poses
 
     scene = load_scene(scene_name)

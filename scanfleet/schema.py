@@ -133,6 +133,70 @@ METRICS = _schema(
     "run metrics in long form",
 )
 
+FRONTIERS = _schema(
+    [
+        _f("cluster", pa.int64(), doc="frontier cluster id (stable while the cluster is unchanged)"),
+        _f("i", pa.int32(), "cell", "grid", "cell index along x from the occupancy grid origin"),
+        _f("j", pa.int32(), "cell", "grid"),
+        _f("k", pa.int32(), "cell", "grid"),
+        _f("x", pa.float32(), "m", "world", "cell centre"),
+        _f("y", pa.float32(), "m", "world"),
+        _f("z", pa.float32(), "m", "world"),
+    ],
+    "frontier cells (known-free cells next to unknown cells) with their cluster",
+)
+
+TASKS = _schema(
+    [
+        _f("task_id", pa.int64(), doc="task id; for exploration tasks the id of the frontier cluster"),
+        _f("kind", pa.string(), doc="'exploration' (reconstruction tasks come later)"),
+        _f("x", pa.float64(), "m", "world", "viewpoint position"),
+        _f("y", pa.float64(), "m", "world"),
+        _f("z", pa.float64(), "m", "world"),
+        _f("yaw", pa.float64(), "rad", "world", "about world z from +x"),
+        _f("pitch", pa.float64(), "rad", "world", "positive looks up"),
+        _f("gain", pa.float64(), "cells", doc="frontier cells the viewpoint sees (frustum and ray cast)"),
+        _f("frontier_cluster", pa.int64(), doc="frontier cluster the task observes"),
+        _f("n_cells", pa.int32(), "cells", doc="size of that frontier cluster"),
+    ],
+    "tasks: viewpoints to visit, one per frontier cluster",
+)
+
+ASSIGNMENT = _schema(
+    [
+        _f("task_id", pa.int64()),
+        _f("robot", pa.int32(), doc="robot index, 0-based"),
+        _f("cluster", pa.int32(), doc="K-means cluster of the task (matched to the robot)"),
+    ],
+    "which robot does each task",
+)
+
+TOURS = _schema(
+    [
+        _f("robot", pa.int32()),
+        _f("order", pa.int32(), doc="position in the robot's tour, 0 = first task; -1 for a dropped task"),
+        _f("task_id", pa.int64()),
+        _f("cost_s", pa.float64(), "s", doc="t_lb of the leg from the previous node (robot or task); NaN when dropped"),
+        _f("length_m", pa.float64(), "m", doc="path length of that leg (A* on the grid, straight when free); NaN when dropped"),
+        _f("status", pa.string(), doc="'planned' or 'unreachable' (dropped, with a warning)"),
+        _f("reached", pa.bool_(), doc="whether the executed path of this iteration reaches the task"),
+    ],
+    "per robot the order of its tasks (open ATSP from the robot's pose)",
+)
+
+TRAJECTORIES = _schema(
+    [
+        _f("robot", pa.int32()),
+        _f("t_s", pa.float64(), "s", doc="time since the start of this iteration's motion"),
+        _f("x", pa.float64(), "m", "world"),
+        _f("y", pa.float64(), "m", "world"),
+        _f("z", pa.float64(), "m", "world"),
+        _f("yaw", pa.float64(), "rad", "world", "about world z from +x"),
+        _f("pitch", pa.float64(), "rad", "world", "positive looks up"),
+    ],
+    "executed trajectory of each robot in this iteration, sampled in time",
+)
+
 ARTIFACTS: dict[str, pa.Schema] = {
     "frames": FRAMES,
     "viewpoints": VIEWPOINTS,
@@ -142,6 +206,11 @@ ARTIFACTS: dict[str, pa.Schema] = {
     "mesh_triangles": MESH_TRIANGLES,
     "timings": TIMINGS,
     "metrics": METRICS,
+    "frontiers": FRONTIERS,
+    "tasks": TASKS,
+    "assignment": ASSIGNMENT,
+    "tours": TOURS,
+    "trajectories": TRAJECTORIES,
 }
 
 

@@ -20,8 +20,8 @@ import pyarrow as pa
 from scipy.optimize import linear_sum_assignment
 
 from scanfleet.errors import InputError
-from scanfleet.stages.planning_config import ClusterConfig
-from scanfleet.stages.planning_schema import empty_planning_table, make_planning_table
+from scanfleet.config import ClusterConfig
+from scanfleet.schema import empty_table, make_table
 
 log = logging.getLogger(__name__)
 
@@ -100,7 +100,7 @@ def cluster_tasks(tasks: pa.Table, robot_states: np.ndarray, cfg: ClusterConfig,
     robot_states = robot_states.reshape(-1, robot_states.shape[-1])
     n_robots = len(robot_states)
     if tasks.num_rows == 0:
-        return ClusterOutput(empty_planning_table("assignment"), {"T_colla": time.perf_counter() - t0})
+        return ClusterOutput(empty_table("assignment"), {"T_colla": time.perf_counter() - t0})
     xy = np.stack([tasks["x"].to_numpy(), tasks["y"].to_numpy()], axis=1)
     k = min(n_robots, len(xy))
     labels, centroids = kmeans(xy, k, cfg)
@@ -117,7 +117,7 @@ def cluster_tasks(tasks: pa.Table, robot_states: np.ndarray, cfg: ClusterConfig,
             dist[~reachable[bad]] = np.inf
             robot_of_task[bad] = dist.argmin(axis=1)
             log.debug("%d tasks moved to a robot that can reach them", int(bad.sum()))
-    table = make_planning_table("assignment", {
+    table = make_table("assignment", {
         "task_id": tasks["task_id"].to_numpy(), "robot": robot_of_task.astype(np.int32),
         "cluster": labels.astype(np.int32)})
     return ClusterOutput(table, {"T_colla": time.perf_counter() - t0})

@@ -24,7 +24,7 @@ from scipy import ndimage
 
 from scanfleet.config import RobotConfig
 from scanfleet.stages.occupancy import OccupancyGrid
-from scanfleet.stages.planning_config import EsdfConfig
+from scanfleet.config import EsdfConfig
 
 log = logging.getLogger(__name__)
 

@@ -28,8 +28,8 @@ import pyarrow as pa
 from scipy import ndimage
 
 from scanfleet.stages.occupancy import OccupancyGrid
-from scanfleet.stages.planning_config import FrontierConfig
-from scanfleet.stages.planning_schema import empty_planning_table, make_planning_table
+from scanfleet.config import FrontierConfig
+from scanfleet.schema import empty_table, make_table
 
 log = logging.getLogger(__name__)
 
@@ -252,11 +252,11 @@ def record_visits(state: FrontierState, cluster_ids) -> None:
 def frontiers_table(state: FrontierState) -> pa.Table:
     """The clustered frontier cells (schema `frontiers`); unclustered (too small) groups are left out."""
     if not state.clusters:
-        return empty_planning_table("frontiers")
+        return empty_table("frontiers")
     ids = sorted(state.clusters)
     cells = np.concatenate([state.clusters[c].cells for c in ids])
     cluster = np.concatenate([np.full(state.clusters[c].size, c, np.int64) for c in ids])
     centres = state.origin + (cells + 0.5) * state.resolution
-    return make_planning_table("frontiers", {
+    return make_table("frontiers", {
         "cluster": cluster, "i": cells[:, 0], "j": cells[:, 1], "k": cells[:, 2],
         "x": centres[:, 0], "y": centres[:, 1], "z": centres[:, 2]})

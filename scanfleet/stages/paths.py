@@ -40,10 +40,9 @@ from scipy.sparse import csgraph
 from scanfleet.config import RobotConfig
 from scanfleet.errors import ConfigError, InputError
 from scanfleet.geometry import wrap_angle
-from scanfleet.schema import empty_table, make_table
 from scanfleet.stages.esdf import Esdf, nearest_traversable, segments_on
-from scanfleet.stages.planning_config import PathConfig
-from scanfleet.stages.planning_schema import empty_planning_table, make_planning_table
+from scanfleet.config import PathConfig
+from scanfleet.schema import empty_table, make_table
 from scanfleet.stages.robots import RobotModel
 
 log = logging.getLogger(__name__)
@@ -577,8 +576,8 @@ def plan_paths(esdf: Esdf, robot_states: np.ndarray, tasks: pa.Table, assignment
         new_states[r] = traj.states[-1]
         lengths[r] = traj.length_m
         durations[r] = traj.t_s[-1]
-    tours = make_planning_table("tours", tour_cols) if tour_cols["robot"] else empty_planning_table("tours")
-    trajectories = make_planning_table("trajectories", traj_cols) if traj_cols["robot"] else empty_planning_table("trajectories")
+    tours = make_table("tours", tour_cols) if tour_cols["robot"] else empty_table("tours")
+    trajectories = make_table("trajectories", traj_cols) if traj_cols["robot"] else empty_table("trajectories")
     next_views = make_table("viewpoints", view_cols) if view_cols["robot"] else empty_table("viewpoints")
     timings = {"T_sr": t_sr, "graph_s": graph_s, "solvers": solvers, "total_s": time.perf_counter() - t_start}
     return PathPlan(tours, trajectories, next_views, new_states, lengths, durations, timings, reached)

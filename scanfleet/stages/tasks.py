@@ -26,8 +26,8 @@ from scanfleet.config import RobotConfig, SensorConfig
 from scanfleet.stages.esdf import Esdf
 from scanfleet.stages.frontiers import FrontierCluster, FrontierState, frontiers_table
 from scanfleet.stages.occupancy import OccupancyGrid
-from scanfleet.stages.planning_config import ExplorationTaskConfig
-from scanfleet.stages.planning_schema import empty_planning_table, make_planning_table
+from scanfleet.config import ExplorationTaskConfig
+from scanfleet.schema import empty_table, make_table
 
 log = logging.getLogger(__name__)
 
@@ -221,13 +221,13 @@ def generate_tasks(grid: OccupancyGrid, frontiers: FrontierState, esdf: Esdf, cf
     if rows:
         vp = np.stack([r[1] for r in rows])
         ids = np.array([r[0] for r in rows], np.int64)
-        tasks = make_planning_table("tasks", {
+        tasks = make_table("tasks", {
             "task_id": ids, "kind": ["exploration"] * len(rows),
             "x": vp[:, 0], "y": vp[:, 1], "z": vp[:, 2], "yaw": vp[:, 3], "pitch": vp[:, 4],
             "gain": np.array([r[2] for r in rows]), "frontier_cluster": ids,
             "n_cells": np.array([r[3] for r in rows], np.int32)})
     else:
-        tasks = empty_planning_table("tasks")
+        tasks = empty_table("tasks")
     t1 = time.perf_counter()
     table = frontiers_table(frontiers)
     timings = {"viewpoints_s": t1 - t0, "frontier_table_s": time.perf_counter() - t1,

@@ -5,14 +5,14 @@ import pytest
 
 from scanfleet.errors import InputError
 from scanfleet.stages.cluster import cluster_tasks, kmeans
-from scanfleet.stages.planning_config import ClusterConfig
-from scanfleet.stages.planning_schema import ASSIGNMENT, make_planning_table
+from scanfleet.config import ClusterConfig
+from scanfleet.schema import ASSIGNMENT, make_table
 
 
 def tasks_at(xy) -> "pa.Table":  # noqa: F821
     xy = np.asarray(xy, float).reshape(-1, 2)
     n = len(xy)
-    return make_planning_table("tasks", {
+    return make_table("tasks", {
         "task_id": np.arange(100, 100 + n), "kind": ["exploration"] * n, "x": xy[:, 0], "y": xy[:, 1],
         "z": np.ones(n), "yaw": np.zeros(n), "pitch": np.zeros(n), "gain": np.ones(n),
         "frontier_cluster": np.arange(100, 100 + n), "n_cells": np.full(n, 10, np.int32)})

@@ -17,7 +17,7 @@ from scanfleet.frames import Frame
 from scanfleet.geometry import viewpoint_to_pose
 from scanfleet.stages.occupancy import OccupancyGrid, update_occupancy
 from scanfleet.stages.paths import plan_iteration
-from scanfleet.stages.planning_config import EsdfConfig, PlanningConfig
+from scanfleet.config import EsdfConfig, PlanningConfig
 from scanfleet.stages.robots import (
     FleetState, footprint_probe_points, spin_viewpoints, start_viewpoints, validate_start_poses,
 )

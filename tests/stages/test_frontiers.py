@@ -5,7 +5,7 @@ import numpy as np
 from scanfleet.config import OccupancyConfig
 from scanfleet.stages.frontiers import frontier_band, frontiers_table, update_frontiers
 from scanfleet.stages.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
-from scanfleet.stages.planning_config import FrontierConfig
+from scanfleet.config import FrontierConfig
 
 
 def grid_from_states(states: np.ndarray, resolution: float = 0.1, origin=(0.0, 0.0, 0.0)) -> OccupancyGrid:

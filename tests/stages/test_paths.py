@@ -14,8 +14,8 @@ from scanfleet.stages.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 from scanfleet.stages.paths import (
     path_cost, plan_paths, solve_greedy, solve_held_karp, solve_open_atsp, solve_ortools,
 )
-from scanfleet.stages.planning_config import EsdfConfig, PathConfig
-from scanfleet.stages.planning_schema import TOURS, TRAJECTORIES, make_planning_table
+from scanfleet.config import EsdfConfig, PathConfig
+from scanfleet.schema import TOURS, TRAJECTORIES, make_table
 from scanfleet.stages.robots import RobotModel, travel_time_lb
 
 RES = 0.1
@@ -51,14 +51,14 @@ def tasks_table(vps, ids=None):
     vps = np.asarray(vps, float).reshape(-1, 5)
     n = len(vps)
     ids = np.arange(n) if ids is None else np.asarray(ids)
-    return make_planning_table("tasks", {
+    return make_table("tasks", {
         "task_id": ids, "kind": ["exploration"] * n, "x": vps[:, 0], "y": vps[:, 1], "z": vps[:, 2],
         "yaw": vps[:, 3], "pitch": vps[:, 4], "gain": np.ones(n), "frontier_cluster": ids,
         "n_cells": np.full(n, 10, np.int32)})
 
 
 def assignment_table(task_ids, robots):
-    return make_planning_table("assignment", {"task_id": np.asarray(task_ids), "robot": np.asarray(robots, np.int32),
+    return make_table("assignment", {"task_id": np.asarray(task_ids), "robot": np.asarray(robots, np.int32),
                                               "cluster": np.asarray(robots, np.int32)})
 
 

@@ -7,8 +7,8 @@ from scanfleet.config import OccupancyConfig, RobotConfig, SensorConfig
 from scanfleet.stages.esdf import compute_esdf
 from scanfleet.stages.frontiers import update_frontiers
 from scanfleet.stages.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
-from scanfleet.stages.planning_config import EsdfConfig, ExplorationTaskConfig, FrontierConfig
-from scanfleet.stages.planning_schema import TASKS
+from scanfleet.config import EsdfConfig, ExplorationTaskConfig, FrontierConfig
+from scanfleet.schema import TASKS
 from scanfleet.stages.tasks import candidate_viewpoints, evaluate_cluster, generate_tasks, occluded
 
 RES = 0.1

@@ -352,19 +352,15 @@ def _pair_tables(packed, plan: TilePlan):
     tile_cy = (plan.pair_tile // plan.tiles_x).to(packed.dtype) * ts + ts / 2.0
     mx, my = rows[:, 0] - tile_cx, rows[:, 1] - tile_cy
     a, b, c = rows[:, 2], rows[:, 3], rows[:, 4]
-    coef = packed.new_empty(m + 1, 6)
-    coef[:m, 0] = -0.5 * a
-    coef[:m, 1] = -b
-    coef[:m, 2] = -0.5 * c
     amx_bmy = a * mx + b * my
     bmx_cmy = b * mx + c * my
-    coef[:m, 3] = amx_bmy
-    coef[:m, 4] = bmx_cmy
-    coef[:m, 5] = torch.log(rows[:, 5]) - 0.5 * (mx * amx_bmy + my * bmx_cmy)
-    coef[m] = 0.0
-    coef[m, 5] = _DUMMY_LOG_OPACITY
-    feat = packed.new_zeros(m + 1, 4)
-    feat[:m] = rows[:, 6:10]
+    pad = torch.zeros(1, 6, dtype=packed.dtype, device=packed.device)
+    pad[0, 5] = _DUMMY_LOG_OPACITY
+    coef = torch.cat([
+        torch.stack([-0.5 * a, -b, -0.5 * c, amx_bmy, bmx_cmy, torch.log(rows[:, 5]) - 0.5 * (mx * amx_bmy + my * bmx_cmy)], 1),
+        pad,
+    ])
+    feat = torch.cat([rows[:, 6:10], pad[:, :4] * 0])
     return coef, feat, rows, mx, my
 
 
@@ -374,14 +370,17 @@ def _pair_tables_backward(grad_coef, grad_feat, rows, mx, my, pair_gaussian, n_v
     a, b, c, o = rows[:, 2], rows[:, 3], rows[:, 4], rows[:, 5]
     amx_bmy = a * mx + b * my
     bmx_cmy = b * mx + c * my
-    grad_rows = torch.empty_like(rows)
-    grad_rows[:, 0] = h3 * a + h4 * b - h5 * amx_bmy
-    grad_rows[:, 1] = h3 * b + h4 * c - h5 * bmx_cmy
-    grad_rows[:, 2] = -0.5 * h0 + h3 * mx - 0.5 * h5 * mx * mx
-    grad_rows[:, 3] = -h1 + h3 * my + h4 * mx - h5 * mx * my
-    grad_rows[:, 4] = -0.5 * h2 + h4 * my - 0.5 * h5 * my * my
-    grad_rows[:, 5] = h5 / o
-    grad_rows[:, 6:10] = grad_feat
+    grad_rows = torch.cat([
+        torch.stack([
+            h3 * a + h4 * b - h5 * amx_bmy,
+            h3 * b + h4 * c - h5 * bmx_cmy,
+            -0.5 * h0 + h3 * mx - 0.5 * h5 * mx * mx,
+            -h1 + h3 * my + h4 * mx - h5 * mx * my,
+            -0.5 * h2 + h4 * my - 0.5 * h5 * my * my,
+            h5 / o,
+        ], 1),
+        grad_feat,
+    ], 1)
     return rows.new_zeros(n_visible, rows.shape[1]).index_add_(0, pair_gaussian, grad_rows)
 
 
@@ -394,12 +393,13 @@ class _ChunkRecord:
     feat: torch.Tensor  # (n, c, F) features of the slots
     weights: torch.Tensor  # (n, c, P) w = alpha * T_before
     odds: torch.Tensor  # (n, c, P) alpha / (1 - alpha)
-    unclamped: torch.Tensor | None  # (n, c, P) 1.0 where alpha < MAX_ALPHA, 0.0 where clamped (None: none clamped)
+    clamped_rows: torch.Tensor | None  # (k,) flat (tile, slot) rows holding opacity > MAX_ALPHA pairs (None: none)
+    unclamped: torch.Tensor | None  # (k, P) 1.0 where alpha < MAX_ALPHA, 0.0 where clamped
     newly_done: torch.Tensor | None  # (n, P) bool, pixels that terminated in this chunk
     subset: torch.Tensor | None  # when not None, the group was compacted to these current tiles before this chunk
 
 
-def _composite_group(coef_rows, feat_rows, pair_index, counts, t_start, basis, chunk, opaque_chunks, save, stats):
+def _composite_group(coef_rows, feat_rows, pair_index, opaque_rows, counts, t_start, basis, chunk, opaque_chunks, save, stats):
     """Composite one group front to back; returns (acc (A, P, F), T_final (A, P), chunk records).
 
     Tiles are sorted by pair count (largest first), so the tiles that still have pairs at a slot are a
@@ -427,30 +427,32 @@ def _composite_group(coef_rows, feat_rows, pair_index, counts, t_start, basis, c
         sl = slice(start - base, start - base + chunk)
         coef, feat = coef_rows[:n, sl], feat_rows[:n, sl]
         t_cur = t_carry[:n]
-        # log alpha = coef . basis. Clamp before exp: exp of very negative numbers would give denormals,
+        # log alpha = coef . basis (one GEMM). Clamp before exp: exp of very negative numbers gives denormals,
         # and arithmetic on denormals is ~30x slower on x86. Skipped pairs get alpha exactly 0.
-        alpha = torch.matmul(coef, basis).clamp_(min=_MIN_LOG_ALPHA).exp_()
+        alpha = torch.mm(coef.reshape(-1, 6), basis).view(n, chunk, n_pix).clamp_(min=_MIN_LOG_ALPHA).exp_()
         alpha = F.threshold(alpha, ALPHA_THRESHOLD, 0.0, inplace=True)
-        unclamped = None
+        clamped_rows = unclamped = None
         if opaque_chunks[start // chunk]:
-            unclamped = (alpha <= MAX_ALPHA).to(dtype) if save else None
-            alpha.clamp_(max=MAX_ALPHA)
-        # Transmittance: cumprod over [T_start, 1 - alpha_0, 1 - alpha_1, ...] gives T before and after each pair.
-        trans = torch.empty(n, chunk + 1, n_pix, dtype=dtype, device=device)
-        trans[:, 0] = t_cur
-        one_minus = trans[:, 1:]
-        torch.sub(one, alpha, out=one_minus)
-        trans = torch.cumprod(trans, dim=1)
-        last = trans[:, -1]
+            # Only pairs with opacity > MAX_ALPHA can be clamped: handle their rows alone.
+            clamped_rows = torch.nonzero(opaque_rows[:n, sl].reshape(-1)).squeeze(1)
+            flat = alpha.view(n * chunk, n_pix)
+            rows_alpha = flat.index_select(0, clamped_rows)
+            if save:
+                unclamped = torch.ceil_(torch.rsub(rows_alpha, MAX_ALPHA).clamp_(min=0.0))
+            flat.index_copy_(0, clamped_rows, rows_alpha.clamp_(max=MAX_ALPHA))
+        # w_i = T_before_i alpha_i = T_after_i * alpha_i / (1 - alpha_i): one cumprod of (1 - alpha), started at T.
+        one_minus = torch.rsub(alpha, 1.0)
+        odds = alpha.div_(one_minus)  # alpha / (1 - alpha); alpha itself is not needed any more
+        one_minus[:, 0].mul_(t_cur)
+        t_after = torch.cumprod(one_minus, dim=1)
+        last = t_after[:, -1].clone()
         newly_done = (last <= TRANSMITTANCE_EPS) & (t_cur > 0)
         terminated = bool(newly_done.any())
         if terminated:
             # Past the cut-off T may underflow into denormals; zero everything below 1e-30 (compares only).
-            trans = F.threshold(trans, 1e-30, 0.0, inplace=True)
-            keep = torch.ceil_(F.threshold(trans[:, 1:], TRANSMITTANCE_EPS, 0.0))  # 1.0 while T_after > eps
-            alpha.mul_(keep)
-        t_before = trans[:, :-1]
-        weights = t_before * alpha
+            t_after = F.threshold(t_after, 1e-30, 0.0, inplace=True)
+            odds.mul_(torch.ceil_(F.threshold(t_after, TRANSMITTANCE_EPS, 0.0)))  # keep pairs while T_after > eps
+        weights = t_after.mul_(odds)
         if terminated:
             t_end = t_cur - weights.sum(dim=1)  # T after the last composited pair
             t_final[:n] = torch.where(newly_done, t_end, t_final[:n])
@@ -460,11 +462,11 @@ def _composite_group(coef_rows, feat_rows, pair_index, counts, t_start, basis, c
             t_carry[:n] = last
         acc[:n].baddbmm_(weights.transpose(1, 2), feat)
         if stats is not None:
-            stats["evaluated_pairs"] += alpha.numel()
+            stats["evaluated_pairs"] += weights.numel()
             stats["composited_pairs"] += int((weights > 0).sum())
         if save:
-            odds = alpha.div_(one_minus)  # alpha is no longer needed
-            records.append(_ChunkRecord(n, pair_index[:n, sl], feat, weights, odds, unclamped, newly_done, subset))
+            records.append(_ChunkRecord(n, pair_index[:n, sl], feat.contiguous(), weights, odds, clamped_rows, unclamped,
+                                        newly_done, subset))
         subset = None
         if terminated:
             alive = t_carry.amax(dim=1) > 0
@@ -490,6 +492,8 @@ def _composite_group(coef_rows, feat_rows, pair_index, counts, t_start, basis, c
                 cut = slice(base - (start - sl.start), None)
                 coef_rows, feat_rows = coef_rows[keep_tiles, cut], feat_rows[keep_tiles, cut]
                 pair_index = pair_index[keep_tiles, cut]
+                if opaque_rows is not None:
+                    opaque_rows = opaque_rows[keep_tiles, cut]
                 neg_counts = [neg_counts[i] for i in keep_tiles.tolist()]
                 subset = keep_tiles
     t_final = torch.where(t_carry > 0, t_carry, t_final)
@@ -500,18 +504,21 @@ def _composite_group(coef_rows, feat_rows, pair_index, counts, t_start, basis, c
     return acc_out, t_final_out, records
 
 
-def _group_backward(records, grad_acc, remaining, basis_t, grad_coef_table, grad_feat_table):
-    """Replay a group's chunks front to back, writing pair gradients into the (M+1, .) tables."""
-    g_cur, rem = grad_acc, remaining
+def _group_backward(records, grad_acc_t, remaining, basis_t, tril, out):
+    """Replay a group's chunks front to back; appends (pair rows, grad coef, grad feat) of each chunk to out.
+
+    grad_acc_t: (A, F, P) dL/d(accumulated features) of the group's tiles, transposed; remaining: (A, P).
+    """
+    g_cur, rem = grad_acc_t, remaining
     for rec in records:
         if rec.subset is not None:
             g_cur, rem = g_cur[rec.subset], rem[rec.subset]
         n = rec.n_tiles
         g = g_cur[:n]
-        g_dot_f = torch.matmul(rec.feat, g.transpose(1, 2))  # (n, c, P)
-        grad_feat = torch.matmul(rec.weights, g)  # (n, c, F)
+        g_dot_f = torch.bmm(rec.feat, g)  # (n, c, P)
+        grad_feat = torch.bmm(rec.weights, g.transpose(1, 2))  # (n, c, F)
         wgf = g_dot_f.mul_(rec.weights)
-        suffix = torch.cumsum(wgf, dim=1)
+        suffix = torch.matmul(tril, wgf)  # inclusive cumulative sum over the chunk (a GEMM beats cumsum here)
         torch.sub(rem[:n, None, :], suffix, out=suffix)  # derivative mass of the pairs behind each pair
         if rec.newly_done is None:
             rem[:n] = suffix[:, -1]
@@ -519,12 +526,11 @@ def _group_backward(records, grad_acc, remaining, basis_t, grad_coef_table, grad
             rem[:n] = torch.where(rec.newly_done, torch.zeros_like(suffix[:, -1]), suffix[:, -1])
         # d L / d log alpha_i = w_i G.f_i - alpha_i / (1 - alpha_i) * (sum_{j>i} w_j G.f_j + T_N dL/dT_N)
         g_log_alpha = wgf.addcmul_(rec.odds, suffix, value=-1.0)
-        if rec.unclamped is not None:
-            g_log_alpha.mul_(rec.unclamped)
-        grad_coef = torch.matmul(g_log_alpha, basis_t)  # (n, c, 6)
-        flat_index = rec.pair_index.reshape(-1)  # padding slots all write the padding row (dropped)
-        grad_coef_table.index_copy_(0, flat_index, grad_coef.reshape(-1, grad_coef.shape[-1]))
-        grad_feat_table.index_copy_(0, flat_index, grad_feat.reshape(-1, grad_feat.shape[-1]))
+        if rec.clamped_rows is not None:
+            flat = g_log_alpha.view(-1, g_log_alpha.shape[-1])
+            flat.index_copy_(0, rec.clamped_rows, flat.index_select(0, rec.clamped_rows).mul_(rec.unclamped))
+        grad_coef = torch.mm(g_log_alpha.view(-1, g_log_alpha.shape[-1]), basis_t)  # (n * c, 6)
+        out.append((rec.pair_index.reshape(-1), grad_coef, grad_feat.reshape(-1, grad_feat.shape[-1])))
 
 
 def _auto_tile_group(tile_size: int, chunk_size: int) -> int:
@@ -572,14 +578,15 @@ class _TileRasterFunction(torch.autograd.Function):
             coef_rows = coef_table.index_select(0, flat_index).view(len(tiles), n_slots, 6)
             feat_rows = feat_table.index_select(0, flat_index).view(len(tiles), n_slots, n_feat)
             if any_opaque:
-                opaque_chunks = (
-                    opaque.index_select(0, flat_index).view(len(tiles), -1, chunk_size).any(dim=2).any(dim=0).tolist()
-                )
+                opaque_rows = opaque.index_select(0, flat_index).view(len(tiles), n_slots)
+                opaque_chunks = opaque_rows.view(len(tiles), -1, chunk_size).any(dim=2).any(dim=0).tolist()
             else:
+                opaque_rows = None
                 opaque_chunks = [False] * (n_slots // chunk_size)
             t_start = on_image[tiles].to(dtype)
             acc_g, t_final_g, records = _composite_group(
-                coef_rows, feat_rows, pair_index, group_counts, t_start, basis, chunk_size, opaque_chunks, save, stats
+                coef_rows, feat_rows, pair_index, opaque_rows, group_counts, t_start, basis, chunk_size, opaque_chunks,
+                save, stats
             )
             acc[tiles] = acc_g
             t_final[tiles] = t_final_g
@@ -587,6 +594,7 @@ class _TileRasterFunction(torch.autograd.Function):
                 groups.append((tiles, records))
         ctx.groups = groups
         ctx.tile_size = ts
+        ctx.chunk_size = chunk_size
         ctx.pair_gaussian = plan.pair_gaussian
         ctx.n_visible = packed.shape[0]
         ctx.save_for_backward(acc, t_final, rows, mx, my)
@@ -605,11 +613,18 @@ class _TileRasterFunction(torch.autograd.Function):
         # Per pixel: sum_j w_j G.f_j + T_N dL/dT_N over all pairs; decreases as pairs are visited.
         remaining = (grad_acc * acc).sum(-1) + t_final * grad_t_final
         n_pairs = rows.shape[0]
+        tril = torch.tril(torch.ones(ctx.chunk_size, ctx.chunk_size, dtype=dtype, device=device))
+        pieces = []
+        for tiles, records in ctx.groups:
+            g_t = grad_acc.index_select(0, tiles).transpose(1, 2).contiguous()
+            _group_backward(records, g_t, remaining.index_select(0, tiles), basis_t, tril, pieces)
+        ctx.groups = None
         grad_coef = torch.zeros(n_pairs + 1, 6, dtype=dtype, device=device)
         grad_feat = torch.zeros(n_pairs + 1, acc.shape[-1], dtype=dtype, device=device)
-        for tiles, records in ctx.groups:
-            _group_backward(records, grad_acc[tiles], remaining[tiles], basis_t, grad_coef, grad_feat)
-        ctx.groups = None
+        if pieces:
+            index = torch.cat([p[0] for p in pieces])  # padding slots all write the padding row (dropped)
+            grad_coef.index_copy_(0, index, torch.cat([p[1] for p in pieces]))
+            grad_feat.index_copy_(0, index, torch.cat([p[2] for p in pieces]))
         grad_packed = _pair_tables_backward(
             grad_coef[:-1], grad_feat[:-1], rows, mx, my, ctx.pair_gaussian, ctx.n_visible
         )
