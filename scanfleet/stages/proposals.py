@@ -18,9 +18,11 @@ For every instance id in `frame.instance` (0 = none) with a known category:
    pixel (half each; a dilation bleeds onto neighbours), then with probability `band_drop` a
    boundary band `band_width_px` wide is removed on one random side.
 4. Feature. f = normalise(a t_c + (1 - a) (b m_object + (1 - b) m_view) + n) with t_c the text
-   embedding of the true category; m_object a Dirichlet(`confusion_concentration`) mix of
-   `object_confusers` labels fixed per object and m_view one of `confusers` labels drawn in each
-   view, all among the `confuser_pool` labels most similar to the true one; b = `object_confusion`;
+   embedding of the true category; m_object a Dirichlet(`confusion_concentration`) mix of t_c and
+   `object_confusers` labels fixed per object, m_view one of t_c and `confusers` labels drawn in
+   each view, all among the `confuser_pool` labels most similar to the true one (so a poorly seen
+   object is ambiguous between its category and its look-alikes rather than confidently wrong);
+   b = `object_confusion`;
    n isotropic Gaussian noise of expected norm `feature_noise`. The weight a grows with the
    visibility: it is set, per object, so that the probability of the true label under the
    paper's objectness (softmax of `calibration_scale` x cosine over the vocabulary, for the
@@ -208,12 +210,13 @@ class SimDetector:
                 mask = dropped
         return mask
 
-    def _confusion(self, pool: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray | None:
+    def _confusion(self, row: int, pool: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray | None:
+        """A Dirichlet mix of the true label and k labels of its pool: the embedding of an unsure detector."""
         k = min(k, len(pool))
         if k == 0:
             return None
-        picked = rng.choice(pool, size=k, replace=False)
-        weights = rng.dirichlet(np.full(k, self.cfg.confusion_concentration))
+        picked = np.concatenate([[row], rng.choice(pool, size=k, replace=False)])
+        weights = rng.dirichlet(np.full(k + 1, self.cfg.confusion_concentration))
         return weights @ self.vocab.features[picked].astype(np.float64)
 
     def _object_mix(self, row: int, iid: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -223,8 +226,8 @@ class SimDetector:
             cfg = self.cfg
             F = self.vocab.features.astype(np.float64)
             pool = self._pools[row]
-            own = self._confusion(pool, cfg.object_confusers, np.random.default_rng([cfg.seed, iid, 7]))
-            view_mean = F[pool].mean(axis=0) if len(pool) else None
+            own = self._confusion(row, pool, cfg.object_confusers, np.random.default_rng([cfg.seed, iid, 7]))
+            view_mean = (F[row] + F[pool].sum(axis=0)) / (len(pool) + 1) if len(pool) else None
             parts = [(cfg.object_confusion, own), (1.0 - cfg.object_confusion, view_mean)]
             parts = [(w, m) for w, m in parts if m is not None and w > 0]
             expected = sum(w * m for w, m in parts) / sum(w for w, _ in parts) if parts else np.zeros(F.shape[1])
@@ -251,7 +254,7 @@ class SimDetector:
         F = self.vocab.features
         own, _, _ = self._object_mix(row, iid)
         a = self.clean_weight(row, iid, visibility)
-        per_view = self._confusion(self._pools[row], cfg.confusers, rng)
+        per_view = self._confusion(row, self._pools[row], cfg.confusers, rng)
         if per_view is None:
             mix = own
         else:
