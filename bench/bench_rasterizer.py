@@ -36,7 +36,7 @@ from scanfleet.stages.gaussians.reference import rasterize_dense
 rz = importlib.import_module("scanfleet.stages.gaussians.rasterize")  # the module, not the function
 log = logging.getLogger("bench_rasterizer")
 
-DENSE_MEMORY_LIMIT_BYTES = 6 * 1024**3  # the dense reference keeps ~12 (H, W, N) float32 tensors for backward
+DENSE_BYTES_PER_PAIR = 64  # measured: the dense reference keeps ~16 (H, W, N) float32 tensors for backward
 
 
 def make_scene(n: int, seed: int = 0, device: str = "cpu"):
@@ -71,7 +71,7 @@ def camera(width: int, height: int, device: str = "cpu"):
 
 
 def time_fwd_bwd(render, params, repeats: int, sync=None) -> float:
-    """Median seconds of render() + backward of a fixed random-weighted loss."""
+    """Median seconds of render() + backward of loss = sum(rgb) + 0.1 sum(depth) + sum(alpha), after one warm-up."""
     times = []
     for _ in range(repeats + 1):
         for p in params:
@@ -86,16 +86,23 @@ def time_fwd_bwd(render, params, repeats: int, sync=None) -> float:
     return statistics.median(times[1:])  # first run warms up
 
 
-def significant_pairs(params, viewmat, K, width, height) -> int:
-    """Pairs with alpha >= 1/255 (no termination), counted with the torch backend and termination disabled."""
-    saved = rz.TRANSMITTANCE_EPS
-    rz.TRANSMITTANCE_EPS = -1.0
-    try:
-        with torch.no_grad():
-            info = rasterize(*params, viewmat, K, width, height, backend="torch", collect_stats=True)[3]
-    finally:
-        rz.TRANSMITTANCE_EPS = saved
-    return info["composited_pairs"]
+def significant_pairs(params, viewmat, K, width, height, tile_size: int = 8) -> int:
+    """Exact count of (pixel, Gaussian) pairs with alpha >= 1/255, ignoring termination (no compositing)."""
+    with torch.no_grad():
+        proj = rz.project_gaussians(*params, None, viewmat, K, width, height, 0.05, 10.0)
+        plan = rz.build_tile_plan(proj, width, height, tile_size, None, True)
+        coef = rz._pair_tables(proj.packed, plan)[0][:-1]  # drop the padding row
+        basis = rz._pixel_basis(tile_size, coef.dtype, coef.device)
+        ts = tile_size
+        rows = torch.arange(plan.tiles_y * ts)
+        cols = torch.arange(plan.tiles_x * ts)
+        on_image = (rows[:, None] < height) & (cols[None, :] < width)
+        on_image = on_image.reshape(plan.tiles_y, ts, plan.tiles_x, ts).permute(0, 2, 1, 3).reshape(-1, ts * ts)
+        total = 0
+        for i in range(0, len(plan.pair_tile), 8192):
+            alpha = torch.exp((coef[i:i + 8192] @ basis).clamp_(min=-20.0)).clamp_(max=rz.MAX_ALPHA)
+            total += int(((alpha >= rz.ALPHA_THRESHOLD) & on_image[plan.pair_tile[i:i + 8192]]).sum())
+    return total
 
 
 def main():
@@ -103,51 +110,53 @@ def main():
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--quick", action="store_true", help="only 160x120 with 10k Gaussians")
-    parser.add_argument("--tile-size", type=int, default=16)
+    parser.add_argument("--tile-size", type=int, default=8)
     parser.add_argument("--chunk-size", type=int, default=32)
-    parser.add_argument("--tile-group", type=int, default=64)
+    parser.add_argument("--tile-group", type=int, default=None)
+    parser.add_argument("--dense-limit-gb", type=float, default=4.0, help="skip the dense reference above this estimate")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     torch.set_num_threads(args.threads)
     log.info("torch %s, %d threads, repeats %d", torch.__version__, torch.get_num_threads(), args.repeats)
-    sizes = [(160, 120)] if args.quick else [(160, 120), (320, 240)]
-    counts = [10_000] if args.quick else [10_000, 50_000]
+    # (width, height, N); the first row is small enough for the dense reference to fit in memory.
+    configs = [(160, 120, 2_000), (160, 120, 10_000)]
+    if not args.quick:
+        configs += [(160, 120, 50_000), (320, 240, 10_000), (320, 240, 50_000)]
     opts = dict(tile_size=args.tile_size, chunk_size=args.chunk_size, tile_group=args.tile_group)
     header = (f"{'image':>8} {'N':>6} | {'torch ms':>9} | {'dense ms':>9} {'ratio':>6} | {'alpha>=1/255':>12} "
               f"{'evaluated':>10} {'composited':>10} | {'M sig/s':>8} {'M eval/s':>8} | {'gsplat ms':>9}")
     log.info(header)
     log.info("-" * len(header))
-    for width, height in sizes:
+    for width, height, n in configs:
         viewmat, K = camera(width, height)
-        for n in counts:
-            params = make_scene(n)
-            for p in params:
-                p.requires_grad_(True)
-            with torch.no_grad():
-                info = rasterize(*params, viewmat, K, width, height, backend="torch", collect_stats=True, **opts)[3]
-            sig = significant_pairs(params, viewmat, K, width, height)
-            t_torch = time_fwd_bwd(lambda: rasterize(*params, viewmat, K, width, height, backend="torch", **opts), params, args.repeats)
-            dense_bytes = 12 * width * height * n * 4
-            if dense_bytes <= DENSE_MEMORY_LIMIT_BYTES:
-                t_dense = time_fwd_bwd(lambda: rasterize_dense(*params, viewmat, K, width, height), params, max(1, args.repeats // 2))
-                dense_txt = f"{t_dense * 1e3:9.1f} {t_dense / t_torch:6.1f}"
-            else:
-                dense_txt = f"{'skipped':>9} {'-':>6}"
-                log.debug("dense reference skipped at %dx%d N=%d: needs about %.1f GB", width, height, n, dense_bytes / 1e9)
-            gs_txt = f"{'no CUDA':>9}"
-            if torch.cuda.is_available() and rz.gsplat_available():
-                cuda_params = [p.detach().cuda().requires_grad_(True) for p in params]
-                vm_c, K_c = viewmat.cuda(), K.cuda()
-                t_gs = time_fwd_bwd(lambda: rasterize(*cuda_params, vm_c, K_c, width, height, backend="gsplat"), cuda_params,
-                                    args.repeats, sync=torch.cuda.synchronize)
-                gs_txt = f"{t_gs * 1e3:9.2f}"
-            log.info(
-                f"{width}x{height:<4} {n:>6} | {t_torch * 1e3:9.1f} | {dense_txt} | {sig:>12,} {info['evaluated_pairs']:>10,} "
-                f"{info['composited_pairs']:>10,} | {sig / t_torch / 1e6:8.2f} {info['evaluated_pairs'] / t_torch / 1e6:8.2f} | {gs_txt}"
-            )
+        params = make_scene(n)
+        for p in params:
+            p.requires_grad_(True)
+        with torch.no_grad():
+            info = rasterize(*params, viewmat, K, width, height, backend="torch", collect_stats=True, **opts)[3]
+        sig = significant_pairs(params, viewmat, K, width, height)
+        t_torch = time_fwd_bwd(lambda: rasterize(*params, viewmat, K, width, height, backend="torch", **opts), params, args.repeats)
+        dense_bytes = DENSE_BYTES_PER_PAIR * width * height * n
+        if dense_bytes <= args.dense_limit_gb * 1024**3:
+            t_dense = time_fwd_bwd(lambda: rasterize_dense(*params, viewmat, K, width, height), params, 1)
+            dense_txt = f"{t_dense * 1e3:9.1f} {t_dense / t_torch:6.1f}"
+        else:
+            dense_txt = f"{'> %.0f GB' % (dense_bytes / 1024**3):>9} {'-':>6}"
+        gs_txt = f"{'no CUDA':>9}"
+        if torch.cuda.is_available() and rz.gsplat_available():
+            cuda_params = [p.detach().cuda().requires_grad_(True) for p in params]
+            vm_c, K_c = viewmat.cuda(), K.cuda()
+            t_gs = time_fwd_bwd(lambda: rasterize(*cuda_params, vm_c, K_c, width, height, backend="gsplat"), cuda_params,
+                                args.repeats, sync=torch.cuda.synchronize)
+            gs_txt = f"{t_gs * 1e3:9.2f}"
+        log.info(
+            f"{width}x{height:<4} {n:>6} | {t_torch * 1e3:9.1f} | {dense_txt} | {sig:>12,} {info['evaluated_pairs']:>10,} "
+            f"{info['composited_pairs']:>10,} | {sig / t_torch / 1e6:8.2f} {info['evaluated_pairs'] / t_torch / 1e6:8.2f} | {gs_txt}"
+        )
     if not torch.cuda.is_available():
         log.info("gsplat column: no CUDA device here, gsplat not timed")
-    log.info("dense reference 'skipped': its (H, W, N) tensors would exceed %.0f GB", DENSE_MEMORY_LIMIT_BYTES / 1024**3)
+    log.info("dense column '> X GB': skipped, the naive reference would need about X GB (%d bytes per pixel x Gaussian)",
+             DENSE_BYTES_PER_PAIR)
 
 
 if __name__ == "__main__":

@@ -733,7 +733,7 @@ def rasterize(
     backend: str = "auto",
     background=None,
     sh_degree: int | None = None,
-    tile_size: int = 16,
+    tile_size: int = 8,
     chunk_size: int = 32,
     tile_group: int | None = None,
     max_gaussians_per_tile: int | None = 8192,

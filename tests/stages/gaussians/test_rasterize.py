@@ -76,6 +76,7 @@ def test_forward_and_gradients_match_dense_reference(options):
 @pytest.mark.parametrize("options", TILINGS)
 def test_early_termination_matches_dense_reference(options):
     params = _scene(n=80, opacity_range=(0.9, 1.0), scale_range=(0.1, 0.4))
+    params[3][:12] = 1.0  # alpha clamped at 0.999 near these centres
     out = _compare(params, options)
     assert float(out[2].detach().max()) > 1 - 2e-4  # some pixels reach the 1e-4 transmittance cut-off
 
