@@ -15,6 +15,8 @@ Pair counts, stated honestly:
   per-pixel pair list without termination, like the NOTES.md prototype, composites); computed once with
   the dense reference where it fits, else with the torch backend and termination switched off.
 - "composited": pairs that actually enter the compositing (alpha >= 1/255, before termination).
+"autograd" is the same tiled image model differentiated by plain autograd (no custom backward, no chunks,
+no early exit), to show what the hand-written backward buys.
 Throughput is given as alpha>=1/255 pairs per second of forward+backward (comparable to the NOTES.md
 prototype's 1.5 M pairs/s) and as evaluated pairs per second.
 """
@@ -105,6 +107,41 @@ def significant_pairs(params, viewmat, K, width, height, tile_size: int = 8) -> 
     return total
 
 
+def rasterize_tiles_autograd(means, quats, scales, opacities, colors, viewmat, K, width, height, tile_size=8):
+    """The same tiled image model with plain autograd (no custom backward, no chunking or early exit): for timing only."""
+    proj = rz.project_gaussians(means, quats, scales, opacities, colors, None, viewmat, K, width, height, 0.05, 10.0)
+    plan = rz.build_tile_plan(proj, width, height, tile_size, None, True)
+    coef, feat, _, _, _ = rz._pair_tables(proj.packed, plan)
+    basis = rz._pixel_basis(tile_size, coef.dtype, coef.device)
+    n_tiles, n_pix = plan.tiles_x * plan.tiles_y, tile_size * tile_size
+    order = torch.argsort(plan.tile_counts, descending=True)
+    counts = plan.tile_counts[order].tolist()
+    acc_tiles, t_tiles, tile_ids = [], [], []
+    group = rz._auto_tile_group(tile_size, 32)
+    for g0 in range(0, sum(c > 0 for c in counts), group):
+        tiles = order[g0:g0 + group]
+        slots = torch.arange(counts[g0])
+        index = torch.where(slots[None] < plan.tile_counts[tiles][:, None], plan.tile_offsets[tiles][:, None] + slots[None],
+                            coef.shape[0] - 1)
+        log_alpha = coef[index] @ basis  # (A, L, P)
+        alpha = torch.exp(log_alpha.clamp(min=-12.0))
+        alpha = torch.where(alpha >= rz.ALPHA_THRESHOLD, alpha, torch.zeros_like(alpha)).clamp(max=rz.MAX_ALPHA)
+        keep = (torch.cumprod(1 - alpha, dim=1) > rz.TRANSMITTANCE_EPS).detach()
+        alpha = alpha * keep
+        t_after = torch.cumprod(1 - alpha, dim=1)
+        t_before = torch.cat([torch.ones_like(t_after[:, :1]), t_after[:, :-1]], dim=1)
+        acc_tiles.append(torch.bmm((alpha * t_before).transpose(1, 2), feat[index]))
+        t_tiles.append(t_after[:, -1])
+        tile_ids.append(tiles)
+    ids = torch.cat(tile_ids)
+    acc = torch.zeros(n_tiles, n_pix, 4).index_copy(0, ids, torch.cat(acc_tiles))
+    t_final = torch.ones(n_tiles, n_pix).index_copy(0, ids, torch.cat(t_tiles))
+    rgb_depth = rz._tiles_to_image(acc, plan)
+    alpha_img = 1 - rz._tiles_to_image(t_final, plan)
+    depth = torch.where(alpha_img > 0, rgb_depth[..., 3] / alpha_img.clamp_min(1e-10), torch.zeros_like(alpha_img))
+    return rgb_depth[..., :3], depth, alpha_img
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
@@ -123,7 +160,7 @@ def main():
     if not args.quick:
         configs += [(160, 120, 50_000), (320, 240, 10_000), (320, 240, 50_000)]
     opts = dict(tile_size=args.tile_size, chunk_size=args.chunk_size, tile_group=args.tile_group)
-    header = (f"{'image':>8} {'N':>6} | {'torch ms':>9} | {'dense ms':>9} {'ratio':>6} | {'alpha>=1/255':>12} "
+    header = (f"{'image':>8} {'N':>6} | {'torch ms':>9} | {'autograd':>8} | {'dense ms':>9} {'ratio':>6} | {'alpha>=1/255':>12} "
               f"{'evaluated':>10} {'composited':>10} | {'M sig/s':>8} {'M eval/s':>8} | {'gsplat ms':>9}")
     log.info(header)
     log.info("-" * len(header))
@@ -136,6 +173,8 @@ def main():
             info = rasterize(*params, viewmat, K, width, height, backend="torch", collect_stats=True, **opts)[3]
         sig = significant_pairs(params, viewmat, K, width, height)
         t_torch = time_fwd_bwd(lambda: rasterize(*params, viewmat, K, width, height, backend="torch", **opts), params, args.repeats)
+        t_auto = time_fwd_bwd(lambda: rasterize_tiles_autograd(*params, viewmat, K, width, height, args.tile_size), params,
+                              max(1, args.repeats // 2))
         dense_bytes = DENSE_BYTES_PER_PAIR * width * height * n
         if dense_bytes <= args.dense_limit_gb * 1024**3:
             t_dense = time_fwd_bwd(lambda: rasterize_dense(*params, viewmat, K, width, height), params, 1)
@@ -150,7 +189,7 @@ def main():
                                 args.repeats, sync=torch.cuda.synchronize)
             gs_txt = f"{t_gs * 1e3:9.2f}"
         log.info(
-            f"{width}x{height:<4} {n:>6} | {t_torch * 1e3:9.1f} | {dense_txt} | {sig:>12,} {info['evaluated_pairs']:>10,} "
+            f"{width}x{height:<4} {n:>6} | {t_torch * 1e3:9.1f} | {t_auto * 1e3:8.1f} | {dense_txt} | {sig:>12,} {info['evaluated_pairs']:>10,} "
             f"{info['composited_pairs']:>10,} | {sig / t_torch / 1e6:8.2f} {info['evaluated_pairs'] / t_torch / 1e6:8.2f} | {gs_txt}"
         )
     if not torch.cuda.is_available():

@@ -17,10 +17,12 @@ Gaussian that would take its transmittance to 1e-4 or below.
 The PyTorch backend bins Gaussians into square tiles (exact pixel bounding box of the alpha >= 1/255
 ellipse, optionally tightened by an exact ellipse/tile test), sorts each tile's list by depth, caps it at
 ``max_gaussians_per_tile``, and composites the tiles in chunks of ``chunk_size`` Gaussians, dense
-within a chunk (batched matrix products, no per-pixel scatter), dropping tiles whose pixels have all
-terminated. The backward pass is hand-written (a custom autograd.Function replaying the same chunks
-front to back), which is several times faster than autograd through the chunks and needs no per-pair
-memory.
+within a chunk (one GEMM gives log alpha from per-pair quadratic coefficients, one cumprod gives
+the transmittances; no per-pixel scatter), skipping tiles once all their pixels have terminated. The
+backward pass is hand-written (a custom autograd.Function): the forward keeps each chunk's weights and
+alpha / (1 - alpha) (8 bytes per evaluated pixel-pair in float32), and the backward replays the chunks
+front to back with three small GEMMs each. bench/bench_rasterizer.py compares it with plain autograd
+through the same tiles.
 """
 
 from __future__ import annotations
