@@ -18,10 +18,11 @@ For every instance id in `frame.instance` (0 = none) with a known category:
    pixel (half each; a dilation bleeds onto neighbours), then with probability `band_drop` a
    boundary band `band_width_px` wide is removed on one random side.
 4. Feature. f = normalise(a t_c + (1 - a) (b m_object + (1 - b) m_view) + n) with t_c the text
-   embedding of the true category; m_object a Dirichlet(`confusion_concentration`) mix of t_c and
-   `object_confusers` labels fixed per object, m_view one of t_c and `confusers` labels drawn in
-   each view, all among the `confuser_pool` labels most similar to the true one (so a poorly seen
-   object is ambiguous between its category and its look-alikes rather than confidently wrong);
+   embedding of the true category; m_object the unit vector, fixed per object, with equal cosines
+   to t_c and to `object_confusers` labels drawn from the `confuser_pool` labels most similar to
+   the true one (a poorly seen object is ambiguous between its category and its look-alikes:
+   objectness about 1 / (object_confusers + 1), rather than confidently wrong); m_view a
+   Dirichlet(`confusion_concentration`) mix of t_c and `confusers` pool labels drawn in each view;
    b = `object_confusion`;
    n isotropic Gaussian noise of expected norm `feature_noise`. The weight a grows with the
    visibility: it is set, per object, so that the probability of the true label under the
@@ -210,6 +211,18 @@ class SimDetector:
                 mask = dropped
         return mask
 
+    def _ambiguous_mix(self, row: int, pool: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray | None:
+        """The unit point in the span of the true label and k labels of its pool that has the same cosine to each of them."""
+        k = min(k, len(pool))
+        if k == 0:
+            return None
+        labels = np.concatenate([[row], rng.choice(pool, size=k, replace=False)])
+        T = self.vocab.features[labels].astype(np.float64)
+        weights = np.linalg.lstsq(T @ T.T, np.ones(k + 1), rcond=None)[0]
+        mix = weights @ T
+        norm = np.linalg.norm(mix)
+        return mix / norm if norm > 1e-9 else T.mean(axis=0)
+
     def _confusion(self, row: int, pool: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray | None:
         """A Dirichlet mix of the true label and k labels of its pool: the embedding of an unsure detector."""
         k = min(k, len(pool))
@@ -226,14 +239,14 @@ class SimDetector:
             cfg = self.cfg
             F = self.vocab.features.astype(np.float64)
             pool = self._pools[row]
-            own = self._confusion(row, pool, cfg.object_confusers, np.random.default_rng([cfg.seed, iid, 7]))
+            own = self._ambiguous_mix(row, pool, cfg.object_confusers, np.random.default_rng([cfg.seed, iid, 7]))
             view_mean = (F[row] + F[pool].sum(axis=0)) / (len(pool) + 1) if len(pool) else None
             parts = [(cfg.object_confusion, own), (1.0 - cfg.object_confusion, view_mean)]
             parts = [(w, m) for w, m in parts if m is not None and w > 0]
             expected = sum(w * m for w, m in parts) / sum(w for w, _ in parts) if parts else np.zeros(F.shape[1])
-            grid = np.linspace(0.0, 1.0, 101)
-            feats = normalize_rows(grid[:, None] * F[row] + (1.0 - grid[:, None]) * expected).astype(np.float64)
-            logits = cfg.calibration_scale * feats @ F.T
+            grid = np.linspace(0.0, 1.0, 41)
+            feats = normalize_rows(grid[:, None] * F[row] + (1.0 - grid[:, None]) * expected)
+            logits = (cfg.calibration_scale * feats @ self.vocab.features.T).astype(np.float64)
             logits -= logits.max(axis=1, keepdims=True)
             p = np.exp(logits)
             p_true = np.maximum.accumulate(p[:, row] / p.sum(axis=1))  # monotone for the inversion

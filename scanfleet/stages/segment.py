@@ -671,8 +671,8 @@ def draw_instance_map(ax, points: np.ndarray, point_instance: np.ndarray, instan
         cmap = plt.get_cmap("tab20")
         colors = cmap((inst[objects][order] * 7) % 20)
         ax.scatter(pts[objects][order, 0], pts[objects][order, 1], s=1.0, c=colors, linewidths=0, rasterized=True)
-    for iid, label, c1, x, y in zip(d["instance_id"], d["label"], d["objectness"], d["cx"], d["cy"]):
-        if iid in structure:
+    for iid, label, c1, x, y, z in zip(d["instance_id"], d["label"], d["objectness"], d["cx"], d["cy"], d["cz"]):
+        if iid in structure or z > z_max:
             continue
         ax.text(x, y, f"{label}\n{c1:.2f}", fontsize=5, ha="center", va="center",
                 bbox=dict(boxstyle="round,pad=0.1", fc="white", alpha=0.6, lw=0))
@@ -695,7 +695,6 @@ def save_instance_topdown(path: str | Path, points: np.ndarray, point_instance: 
     fig, ax = plt.subplots(figsize=(8, 8), dpi=150)
     draw_instance_map(ax, points, point_instance, instances, cfg.plot_z_max, cfg.sim.structure_labels)
     ax.set_title(title)
-    fig.tight_layout()
-    fig.savefig(path)
+    fig.savefig(path, bbox_inches="tight")
     plt.close(fig)
     return path

@@ -50,8 +50,8 @@ class SimDetectorConfig:
     clean_weight_max: float = 1.0
     """Upper clamp of the weight a."""
     object_confusion: float = 0.95
-    """Share of the (1 - a) part that goes to the object's own confusers (fixed per object, like a detector that
-    keeps mistaking this cabinet for a kitchen cabinet); the rest goes to confusers drawn anew in every view."""
+    """Share of the (1 - a) part that goes to the object's own ambiguity (fixed per object, like a detector that
+    keeps hesitating between cabinet and kitchen cabinet for this one); the rest goes to confusers drawn in every view."""
     object_confusers: int = 3
     """Confusers fixed per object ..."""
     confusers: int = 2
@@ -157,8 +157,9 @@ class SegmentConfig:
     sets that lies in, or next to (26-neighbourhood), the other (a view that sees another side of an object touches
     what earlier views saw of it). When a region joins several instances they are merged into the oldest ..."""
     match_similarity: float = 0.9
-    """... provided the cosine between the mask feature and the instance feature reaches this (on the sim detector,
-    views of one object have cosine above 0.88 in 95 % of pairs, objects of other categories below 0.73)."""
+    """... provided the cosine between the mask feature and the instance feature reaches this. Tuned on the sim
+    detector: views of one object have cosine above 0.98 in 95 % of pairs, objects of other categories below 0.76 and
+    other objects of the same category below 0.87 in half of the pairs. Re-tune for the clip backend."""
     merge_overlap: float = 0.5
     """Two instances merge when their contact (as for match_overlap) reaches this ..."""
     merge_similarity: float = 0.9

@@ -511,8 +511,9 @@ def test_apartment_objectness_of_an_object_rises_as_more_of_it_is_seen(apartment
         state, tables = segment(state, S_all, [frame], [detector.propose(frame)], vocab, SegmentConfig(), i)
         pred = point_instance_array(tables["segment_instance_points"], len(S_all))
         ids, counts = np.unique(pred[(gt == obj["instance_id"]) & (pred > 0)], return_counts=True)
+        mostly_on_it = [(n, i) for i, n in zip(ids, counts) if n >= 0.5 * np.count_nonzero(pred == i)]
         c1 = dict(zip(tables["segment_instances"]["instance_id"].to_pylist(), tables["segment_instances"]["objectness"].to_pylist()))
-        values.append(c1[int(ids[np.argmax(counts)])] if len(ids) else 0.0)
+        values.append(c1[int(max(mostly_on_it)[1])] if mostly_on_it else 0.0)  # the object's own instance, if any
     from scipy.stats import spearmanr
 
     logging.getLogger(__name__).info("objectness of %s %d over views showing %s of its pixels: %s", obj["category"],
