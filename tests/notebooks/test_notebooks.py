@@ -1,0 +1,116 @@
+"""Every notebook runs headless (nbclient, the venv's python3 kernel) on smoke runs and is stored without outputs."""
+
+import os
+import re
+from pathlib import Path
+
+import nbformat
+import numpy as np
+import pyarrow as pa
+import pytest
+from nbclient import NotebookClient
+
+from scanfleet.config import build_config
+from scanfleet.inspect import Run
+from scanfleet.pipeline import run_reconstruction
+from scanfleet.store import RunStore
+
+NOTEBOOKS = Path(__file__).resolve().parents[2] / "notebooks"
+ALL_NOTEBOOKS = sorted(NOTEBOOKS.glob("*.ipynb"))
+
+
+@pytest.fixture(scope="module")
+def smoke_runs(tmp_path_factory):
+    """Two smoke variants in one folder: the default capture (with planner artifacts in its last iteration, made up
+    when the capture has no planner) and a scripted sweep with another TSDF voxel size (no planner artifacts)."""
+    out = tmp_path_factory.mktemp("runs")
+    base = {"capture.view_budget": 24}
+    planned = run_reconstruction(build_config("smoke", overrides=base), out, progress=False)
+    swept = run_reconstruction(build_config("smoke", overrides={**base, "capture.source": "sweep", "tsdf.voxel_size": 0.06}),
+                               out, progress=False)
+    last = planned.iterations - 1
+    if "tasks" not in Run(out, planned.run_id).artifacts(last):
+        _add_planner_artifacts(RunStore(out, planned.run_id), last)
+    return out, planned.run_id, last, swept.run_id
+
+
+def _add_planner_artifacts(store: RunStore, iteration: int) -> None:
+    """Made-up frontiers, tasks, assignment, tours and trajectories, so the notebook's planner cells run too."""
+    rng = np.random.default_rng(0)
+    n = 4
+    xy = rng.uniform(1.0, 5.0, size=(n, 2))
+    tables = {
+        "frontiers": pa.table({"cluster": np.repeat(np.arange(n), 3), "i": np.arange(3 * n, dtype=np.int32),
+                               "j": np.zeros(3 * n, np.int32), "k": np.full(3 * n, 10, np.int32),
+                               "x": np.repeat(xy[:, 0], 3).astype(np.float32), "y": np.repeat(xy[:, 1], 3).astype(np.float32),
+                               "z": np.ones(3 * n, np.float32)}),
+        "tasks": pa.table({"task_id": np.arange(n), "kind": ["exploration"] * n, "x": xy[:, 0], "y": xy[:, 1],
+                           "z": np.ones(n), "yaw": rng.uniform(-3, 3, n), "pitch": np.zeros(n), "gain": np.ones(n),
+                           "frontier_cluster": np.arange(n), "n_cells": np.full(n, 3, np.int32)}),
+        "assignment": pa.table({"task_id": np.arange(n), "robot": np.array([0, 0, 1, 1], np.int32),
+                                "cluster": np.array([0, 0, 1, 1], np.int32)}),
+        "tours": pa.table({"robot": np.array([0, 0, 1, 1], np.int32), "order": np.array([0, 1, 0, 1], np.int32),
+                           "task_id": np.arange(n), "cost_s": np.ones(n), "length_m": np.ones(n), "status": ["planned"] * n}),
+        "trajectories": pa.table({"robot": np.array([0, 0, 1, 1], np.int32), "t_s": [0.0, 1.0, 0.0, 1.0],
+                                  "x": xy[:, 0], "y": xy[:, 1], "z": np.ones(n), "yaw": np.zeros(n), "pitch": np.zeros(n)}),
+    }
+    store.write_stage(iteration, "plan", "test-planner-artifacts", tables, 0.01)
+
+
+def _execute(path: Path, env: dict[str, str], cwd: Path) -> nbformat.NotebookNode:
+    notebook = nbformat.read(path, as_version=4)
+    saved = {key: os.environ.get(key) for key in env}
+    os.environ.update(env)  # the kernel inherits this process's environment
+    try:
+        NotebookClient(notebook, kernel_name="python3", timeout=120, allow_errors=False,
+                       resources={"metadata": {"path": str(cwd)}}).execute()
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+    return notebook
+
+
+def _text(notebook: nbformat.NotebookNode) -> str:
+    parts = []
+    for cell in notebook.cells:
+        for output in cell.get("outputs", []):
+            parts.append(output.get("text", "") + str(output.get("data", {}).get("text/plain", "")))
+    return "\n".join(parts)
+
+
+def _images(notebook: nbformat.NotebookNode) -> int:
+    return sum("image/png" in output.get("data", {}) for cell in notebook.cells for output in cell.get("outputs", []))
+
+
+@pytest.mark.parametrize("path", ALL_NOTEBOOKS, ids=lambda p: p.name)
+def test_notebook_is_stored_without_outputs(path):
+    notebook = nbformat.read(path, as_version=4)
+    nbformat.validate(notebook)
+    for cell in notebook.cells:
+        if cell.cell_type == "code":
+            assert cell.outputs == [] and cell.execution_count is None, f"{path.name} has stored outputs"
+
+
+def test_inspect_run_notebook_with_and_without_planner_artifacts(smoke_runs, tmp_path):
+    out, planned, last, swept = smoke_runs
+    env = {"SCANFLEET_RUN": str(out / planned), "SCANFLEET_ITERATION": str(last)}
+    executed = _execute(NOTEBOOKS / "01_inspect_run.ipynb", env, tmp_path)
+    text = _text(executed)
+    assert f"run {planned} (complete)" in text
+    assert re.search(rf"planner artifacts in iteration {last}: frontiers, tasks, assignment, tours, trajectories", text)
+    assert _images(executed) >= 6  # map, maps over the run, frames, planner, timings, known cells
+
+    executed = _execute(NOTEBOOKS / "01_inspect_run.ipynb", {"SCANFLEET_RUN": str(out / swept), "SCANFLEET_ITERATION": "0"},
+                        tmp_path)
+    assert "planner artifacts in iteration 0: none" in _text(executed)
+
+
+def test_compare_variants_notebook(smoke_runs, tmp_path):
+    out = smoke_runs[0]
+    executed = _execute(NOTEBOOKS / "02_compare_variants.ipynb", {"SCANFLEET_RUNS": str(out)}, tmp_path)
+    text = _text(executed)
+    assert "2 complete runs" in text and "tsdf.voxel_size" in text
+    assert _images(executed) >= 3  # metrics, time per stage, curves
