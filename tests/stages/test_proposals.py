@@ -237,7 +237,7 @@ def test_open_clip_loader_with_a_tiny_random_checkpoint(tmp_path):
 
     config = {"embed_dim": 8, "vision_cfg": {"image_size": 32, "layers": 1, "width": 16, "patch_size": 16, "head_width": 8},
               "text_cfg": {"context_length": 77, "vocab_size": 49408, "width": 16, "heads": 2, "layers": 1}}
-    (tmp_path / "TinyCLIP.json").write_text(json.dumps({"model_cfg": config} if False else config))
+    (tmp_path / "TinyCLIP.json").write_text(json.dumps(config))
     open_clip.add_model_config(tmp_path)
     model = open_clip.create_model("TinyCLIP")
     torch.save(model.state_dict(), tmp_path / "tiny.pt")

@@ -443,27 +443,51 @@ def apartment_capture():
     return scene, renderer, frames, load_vocabulary()
 
 
-def run_capture(scene, frames, vocab, cfg, batch=10):
+def run_capture(scene, frames, vocab, cfg, batch=10, tsdf=None):
+    """Fuse the frames in iterations of `batch`, S rebuilt before each: back-projected depth, or the TSDF's surface."""
     from scanfleet.stages.proposals import categories_from_instances_table, propose_frames
 
     categories = categories_from_instances_table(scene.instances_table())
     props = propose_frames(SimDetector(vocab, categories, cfg.sim), frames)
     state = None
     for start in range(0, len(frames), batch):
-        S = surface_points_from_frames(frames[:start + batch], cfg.voxel_size)
+        if tsdf is None:
+            S = surface_points_from_frames(frames[:start + batch], cfg.voxel_size)
+        else:
+            for f in frames[start:start + batch]:
+                tsdf.integrate(f)
+            S = tsdf.surface_points().astype(np.float64)
         state, tables = segment(state, S, frames[start:start + batch], props[start:start + batch], vocab, cfg, start // batch)
     return S, tables, categories
+
+
+def apartment_metrics(scene, S, tables, categories):
+    gt = gt_point_instances(S, scene.vertices, scene.triangles, scene.face_instance)
+    pred = point_instance_array(tables["segment_instance_points"], len(S))
+    inst = tables["segment_instances"]
+    labels = dict(zip(inst["instance_id"].to_pylist(), inst["label"].to_pylist()))
+    return instance_metrics(pred, gt, labels, categories, object_sizes(scene.instances_table()), min_size=0.3)
+
+
+@pytest.mark.slow
+def test_apartment_instance_recall_on_the_tsdf_surface(apartment_capture):
+    """The same capture with S = the TSDF mesh's vertices (denser than the pixels): about 45 s."""
+    from scanfleet.config import TsdfConfig
+    from scanfleet.stages.tsdf import TsdfMap
+
+    scene, _, frames, vocab = apartment_capture
+    S, tables, categories = run_capture(scene, frames, vocab, SegmentConfig(), tsdf=TsdfMap(TsdfConfig()))
+    m = apartment_metrics(scene, S, tables, categories)
+    logging.getLogger(__name__).info("apartment on the TSDF surface: %s", m.as_dict())
+    assert m.recall >= 0.7 and m.precision >= 0.5, m.as_dict()
 
 
 def test_apartment_instance_recall_at_iou_half(apartment_capture):
     scene, _, frames, vocab = apartment_capture
     cfg = SegmentConfig()
     S, tables, categories = run_capture(scene, frames, vocab, cfg)
-    gt = gt_point_instances(S, scene.vertices, scene.triangles, scene.face_instance)
-    pred = point_instance_array(tables["segment_instance_points"], len(S))
     inst = tables["segment_instances"]
-    labels = dict(zip(inst["instance_id"].to_pylist(), inst["label"].to_pylist()))
-    m = instance_metrics(pred, gt, labels, categories, object_sizes(scene.instances_table()), min_size=0.3)
+    m = apartment_metrics(scene, S, tables, categories)
     logging.getLogger(__name__).info("apartment, %d frames: %s", len(frames), m.as_dict())
     assert m.gt_objects >= 40
     assert m.recall >= 0.7, m.as_dict()
