@@ -35,8 +35,7 @@ from scanfleet.errors import InputError
 from scanfleet.frames import Frame
 from scanfleet.stages.proposals import Proposal
 from scanfleet.stages.segment_config import SegmentConfig
-from scanfleet.stages.segment_schema import (SEGMENT_INSTANCE_POINTS, SEGMENT_INSTANCE_VOXELS, SEGMENT_INSTANCES,
-                                             SEGMENT_REC_INSTANCES, make_segment_table)
+from scanfleet.stages.segment_schema import SEGMENT_REC_INSTANCES, make_segment_table
 from scanfleet.stages.vocabulary import Vocabulary, normalize_rows
 
 log = logging.getLogger(__name__)
@@ -282,8 +281,9 @@ def reconstruction_instances(instances: pa.Table, c_min: float = 0.2, c_max: flo
     """The rows of a segment_instances table that form O_rec, as a segment_rec_instances table."""
     keep = reconstruction_mask(instances.column("objectness").to_numpy(), c_min, c_max)
     sub = instances.filter(pa.array(keep))
-    return make_segment_table("segment_rec_instances", {name: sub.column(name) for name in SEGMENT_REC_INSTANCES.names},
-                              {"c_min": repr(c_min), "c_max": repr(c_max)})
+    meta = {k.decode(): v.decode() for k, v in (instances.schema.metadata or {}).items() if k not in (b"doc", b"schema_version")}
+    meta.update({"c_min": repr(c_min), "c_max": repr(c_max)})
+    return make_segment_table("segment_rec_instances", {name: sub.column(name) for name in SEGMENT_REC_INSTANCES.names}, meta)
 
 
 # -- the stage ------------------------------------------------------------------------------------
