@@ -112,3 +112,35 @@ def bag_replay_capture(paths: list[str], frames_per_iteration: int | None, itera
                 "frames_per_iteration": frames_per_iteration, "iteration_seconds": iteration_seconds,
                 "estimated_starts": residuals}
     return ReplayCapture(groups, identity, scene), source.report, residuals
+
+
+class PlannerCapture:
+    """Autonomous capture: the robots spin at their start poses, then take the views the planner plans."""
+
+    def __init__(self, source, scene, start_viewpoints: np.ndarray, spin_views: int):
+        from scanfleet.stages.robots import spin_viewpoints
+
+        self.source = source
+        self.scene = scene
+        self.bounds = np.asarray(scene.bounds, float)
+        self.start_viewpoints = np.asarray(start_viewpoints, float)
+        spins = spin_viewpoints(self.start_viewpoints, spin_views)  # (R, n, 5)
+        robots = np.repeat(np.arange(len(spins), dtype=np.int32), spins.shape[1])
+        from scanfleet.geometry import viewpoints_to_poses
+
+        poses = viewpoints_to_poses(spins.reshape(-1, 5))
+        times = np.tile(np.arange(spins.shape[1], dtype=np.int64) * 400_000_000, len(spins))
+        self._views: dict[int, pa.Table] = {0: viewpoints_table(robots, poses, times)}
+
+    def identity(self) -> str:
+        return self.source.identity()
+
+    def views(self, iteration: int) -> pa.Table | None:
+        return self._views.get(iteration)
+
+    def set_views(self, iteration: int, views: pa.Table) -> None:
+        """The views the planner chose for an iteration."""
+        self._views[iteration] = views
+
+    def frames(self, iteration: int, views: pa.Table, first_frame_index: int) -> list[Frame]:
+        return self.source.capture(views, first_frame_index)

@@ -80,9 +80,12 @@ class RobotConfig:
 class CaptureConfig:
     """Where frames come from and how they are grouped into iterations."""
 
-    source: str = "sweep"
-    """'sweep' (a scripted sweep the simulator makes from the scene's rooms), 'trajectory' (a pose file)
-    or 'replay' (recorded frames, see the replay section)."""
+    source: str = "planner"
+    """'planner' (autonomous: the planner's next views, rendered by the simulator), 'sweep' (a scripted
+    sweep the simulator makes from the scene's floor plan), 'trajectory' (a pose file) or 'replay'
+    (recorded frames, see the replay section)."""
+    initial_spin_views: int = 1
+    """Views each robot takes at its start pose, turning in place, before the planner takes over."""
     trajectory: str = ""
     """Path of a Parquet or CSV trajectory (robot, x, y, z, yaw, pitch or a pose per row); used when source='trajectory'."""
     views_per_iteration: int = 10
@@ -95,7 +98,9 @@ class CaptureConfig:
     """Views per sweep station, spread evenly in yaw."""
 
     def validate(self) -> None:
-        _require(self.source in ("sweep", "trajectory", "replay"), f"capture.source must be 'sweep', 'trajectory' or 'replay', not {self.source!r}")
+        _require(self.source in ("planner", "sweep", "trajectory", "replay"),
+                 f"capture.source must be 'planner', 'sweep', 'trajectory' or 'replay', not {self.source!r}")
+        _require(self.initial_spin_views >= 1, "capture.initial_spin_views must be at least 1")
         _require(self.source != "trajectory" or bool(self.trajectory), "capture.source='trajectory' needs capture.trajectory=FILE (or --trajectory FILE)")
         _require(self.views_per_iteration >= 1, "capture.views_per_iteration must be at least 1")
         _require(self.view_budget >= 1, "capture.view_budget must be at least 1")
@@ -188,7 +193,7 @@ class OccupancyConfig:
     resolution: float = 0.1
     """Cell edge in metres."""
     ray_stride: int = 0
-    """Use every ray_stride-th pixel in each direction for the ray updates; 0 = automatic (rays about a cell apart at 5 m)."""
+    """Use every ray_stride-th pixel in each direction for the ray updates; 0 = automatic (rays about a cell apart at 3 m)."""
     log_odds_hit: float = 0.85
     """Log-odds added to the cell of a depth return."""
     log_odds_miss: float = -0.4

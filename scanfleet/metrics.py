@@ -74,3 +74,41 @@ def metrics_table(metrics: list[Metric]) -> pa.Table:
 def metrics_dict(table: pa.Table) -> dict[str, float]:
     """A `metrics` table -> {name: value}."""
     return dict(zip(table["name"].to_pylist(), table["value"].to_pylist()))
+
+
+class FreeSpaceOracle:
+    """Point queries on a scene's ground-truth free space, from a fine grid (0.05 m) built once."""
+
+    def __init__(self, scene, voxel: float = 0.05):
+        self.origin, shape = scene.grid_for(voxel, margin=0.1)
+        self.voxel = voxel
+        self.free = scene.free_space_mask(self.origin, voxel, shape)
+
+    def is_free(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) metres -> (N,) True where the point is in free space inside the building."""
+        cells = np.floor((np.asarray(points) - self.origin) / self.voxel).astype(int)
+        ok = np.all((cells >= 0) & (cells < np.array(self.free.shape)), axis=1)
+        out = np.zeros(len(cells), bool)
+        out[ok] = self.free[tuple(cells[ok].T)]
+        return out
+
+
+def reachable_free_space(scene, grid, starts: np.ndarray, camera_height: float) -> np.ndarray:
+    """(nx, ny, nz) bool over an occupancy grid: ground-truth free cells in the camera band (camera height
+    +- 0.5 m above the floor) that are 6-connected inside the band to a robot's start camera position."""
+    from scipy import ndimage
+
+    free = scene.free_space_mask(grid.origin, grid.resolution, grid.shape)
+    z = grid.origin[2] + (np.arange(grid.shape[2]) + 0.5) * grid.resolution - scene.floor_z
+    band = np.abs(z - camera_height) <= 0.5
+    labels, _ = ndimage.label(free & band[None, None, :])
+    seeds = grid.world_to_cell(np.asarray(starts)[:, :3])
+    inside = grid.inside(seeds)
+    ids = [labels[tuple(c)] for c in seeds[inside] if labels[tuple(c)] > 0]
+    return np.isin(labels, ids) if ids else np.zeros(grid.shape, bool)
+
+
+def coverage(grid, reachable: np.ndarray) -> float:
+    """Share of the reachable free cells that the grid has observed (free or occupied)."""
+    total = int(reachable.sum())
+    return float((grid.observed & reachable).sum() / total) if total else float("nan")

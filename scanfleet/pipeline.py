@@ -31,6 +31,8 @@ from scanfleet.stages import tsdf as tsdf_module
 from scanfleet.stages.ingest import ingest
 from scanfleet.stages.occupancy import OccupancyGrid, update_occupancy
 from scanfleet.stages.tsdf import TsdfMap, mesh_to_tables, update_tsdf
+from scanfleet.planning import (PlannerState, budget_views, cluster_stage, generate_tasks_stage, plan_paths_stage,
+                                planning_time_rows, robot_states, robots_table)
 from scanfleet.store import RunStore, StageOutputs, code_version, run_stage, sha256_bytes, table_to_parquet_bytes
 
 log = logging.getLogger(__name__)
@@ -98,6 +100,11 @@ class RunContext:
     def scene(self):
         return self.capture.scene
 
+    @property
+    def floor_z(self) -> float:
+        """World z of the floor: the scene's, else the configured one (replays without ground truth)."""
+        return float(self.scene.floor_z) if self.scene is not None else float(self.config.esdf.floor_z)
+
 
 @dataclass
 class RunSummary:
@@ -158,6 +165,12 @@ def _timed(ctx: RunContext, iteration: int, stage: str, fn: Callable[[], StageOu
     ctx.timings.append({"iteration": iteration, "stage": stage, "wall_s": time.perf_counter() - start, "cache_hit": out.cache_hit})
     log.info("iter %d %-12s %s %.2fs", iteration, stage, "cached " if out.cache_hit else "computed", time.perf_counter() - start)
     return out
+
+
+def ensure_maps(ctx: RunContext, maps: MapState, iteration: int, key: str) -> None:
+    """Make the in-memory maps those after update_tsdf of `iteration` (cache key `key`), from the store if needed."""
+    if maps.key != key:
+        _restore_maps(ctx, maps, iteration)
 
 
 def new_maps(ctx: RunContext) -> MapState:
@@ -241,8 +254,25 @@ def scripted_capture(config: RunConfig):
     return ScriptedCapture(SimulatorSource(scene, config.sensor, config.seed), batches, scene.bounds, scene)
 
 
+def planner_capture(config: RunConfig):
+    """The autonomous capture: robots start at the scene's start poses (validated) and follow the planner."""
+    from scanfleet.captures import PlannerCapture
+    from scanfleet.datasets.scenes import load_scene
+    from scanfleet.datasets.simulator import SimulatorSource
+    from scanfleet.metrics import FreeSpaceOracle
+    from scanfleet.stages.robots import start_viewpoints, validate_start_poses
+
+    scene = load_scene(config.scene, seed=config.seed)
+    starts = start_viewpoints(scene.start_poses(config.robots, config.robot.footprint_radius), config.robot, scene.floor_z)
+    lo, hi = scene.bounds
+    validate_start_poses(starts, lo, hi, config.robot, FreeSpaceOracle(scene).is_free, scene.floor_z)
+    return PlannerCapture(SimulatorSource(scene, config.sensor, config.seed), scene, starts, config.capture.initial_spin_views)
+
+
 def build_capture(config: RunConfig):
-    """The capture a config describes: the simulator (sweep or trajectory) or a replay of recordings."""
+    """The capture a config describes: the planner (autonomous), the simulator (sweep or trajectory) or a replay."""
+    if config.capture.source == "planner":
+        return planner_capture(config)
     if config.capture.source != "replay":
         return scripted_capture(config)
     from scanfleet.captures import bag_replay_capture
@@ -275,9 +305,14 @@ def run_reconstruction(config: RunConfig, out_dir: str | Path = "runs", run_id: 
     if ctx.scene is not None:
         _write_scene_tables(ctx)
     maps = new_maps(ctx)
-    previous_key = ""
+    planner = PlannerState()
+    plan = config.capture.source in ("planner", "replay")
+    autonomous = config.capture.source == "planner"
+    robots = _initial_robots(ctx) if plan else None
+    previous_key, previous_gen_key, previous_tours = "", "", None
     frame_index = 0
     iteration = 0
+    stop_reason = "capture finished"
     bar = tqdm(desc=f"run {store.run_id}", unit="iter", disable=not progress)
     with logging_redirect_tqdm():
         while (viewpoints := capture.views(iteration)) is not None and viewpoints.num_rows:
@@ -286,6 +321,29 @@ def run_reconstruction(config: RunConfig, out_dir: str | Path = "runs", run_id: 
             fused = executor.submit("update_tsdf", update_tsdf_stage, ctx, iteration, ingested, maps, previous_key).result()
             previous_key = fused.key
             frame_index += viewpoints.num_rows
+            if plan:
+                if not autonomous:  # a replay plans from where the robots really are
+                    robots = _recorded_robots(robots, viewpoints)
+                generated = executor.submit("generate_tasks", generate_tasks_stage, ctx, iteration, fused, maps, planner,
+                                            robots, previous_tours, previous_gen_key).result()
+                previous_gen_key = generated.key
+                clustered = executor.submit("cluster", cluster_stage, ctx, iteration, generated, fused, maps, planner, robots).result()
+                planned = executor.submit("plan_paths", plan_paths_stage, ctx, iteration, generated, clustered, fused, maps,
+                                          planner, robots).result()
+                ctx.timings.extend(planning_time_rows(iteration, [generated, clustered, planned]))
+                previous_tours = planned.table("tours")
+                if autonomous:
+                    robots = planned.table("robots")
+                    remaining = config.capture.view_budget - frame_index
+                    next_views = budget_views(planned.table("next_views"), remaining)
+                    if generated.table("tasks").num_rows == 0:
+                        stop_reason = "no task left: exploration complete"
+                    elif remaining <= 0:
+                        stop_reason = f"view budget of {config.capture.view_budget} views spent"
+                    elif next_views.num_rows == 0:
+                        stop_reason = "the planner found no reachable task"
+                    else:
+                        capture.set_views(iteration + 1, next_views)
             store.write_timings(iteration, ctx.timings[iter_start:])
             store.update_manifest(iterations_done=iteration + 1, views_done=frame_index)
             iteration += 1
@@ -294,14 +352,46 @@ def run_reconstruction(config: RunConfig, out_dir: str | Path = "runs", run_id: 
     store.drop_iterations_from(iteration)
     if maps.key != previous_key:
         _restore_maps(ctx, maps, iteration - 1)
-    metrics = finalize_run(ctx, maps, frame_index)
-    store.update_manifest(status="complete", finished_at=_now(), metrics=metrics)
-    recomputed = sum(not t["cache_hit"] for t in ctx.timings)
+    log.info("run %s stopped: %s", store.run_id, stop_reason)
+    metrics = finalize_run(ctx, maps, frame_index, iteration)
+    store.update_manifest(status="complete", finished_at=_now(), metrics=metrics, stop_reason=stop_reason)
+    stage_rows = [t for t in ctx.timings if not t["stage"].startswith("T_")]  # T_task etc. are planning times
+    recomputed = sum(not t["cache_hit"] for t in stage_rows)
     summary = RunSummary(store.run_id, store.run_dir, iteration, frame_index, time.perf_counter() - start,
-                         metrics, recomputed, len(ctx.timings) - recomputed)
+                         metrics, recomputed, len(stage_rows) - recomputed)
     log.info("run %s: %d iterations, %d views, %.1fs; %d stages computed, %d from the cache", summary.run_id,
              summary.iterations, summary.views, summary.wall_s, summary.stages_recomputed, summary.stages_cached)
     return summary
+
+
+def _initial_robots(ctx: RunContext) -> pa.Table:
+    """Robot states before the first iteration: the start viewpoints, or the first recorded pose of each robot."""
+    from scanfleet.geometry import pose_to_viewpoint
+
+    capture = ctx.capture
+    if hasattr(capture, "start_viewpoints"):
+        starts = capture.start_viewpoints
+    else:
+        first: dict[int, np.ndarray] = {}
+        for group in capture.groups:
+            for f in group:
+                first.setdefault(f.robot, pose_to_viewpoint(f.pose))
+        starts = np.stack([first[r] for r in sorted(first)])
+    n = len(starts)
+    return robots_table(starts, np.zeros(n), np.zeros(n))
+
+
+def _recorded_robots(robots: pa.Table, views: pa.Table) -> pa.Table:
+    """Robot states after a replayed iteration: each robot's last recorded view (odometry accumulated)."""
+    states = robot_states(robots)
+    time_s = robots["time_s"].to_numpy().copy()
+    length = robots["path_length_m"].to_numpy().copy()
+    for r, x, y, z, yaw, pitch, t in zip(*(views[c].to_numpy() for c in ("robot", "x", "y", "z", "yaw", "pitch", "time_ns"))):
+        if r < len(states):
+            length[r] += float(np.hypot(x - states[r, 0], y - states[r, 1]))
+            states[r] = (x, y, z, yaw, pitch)
+            time_s[r] = t * 1e-9
+    return robots_table(states, time_s, length)
 
 
 def _write_scene_tables(ctx: RunContext) -> None:
@@ -312,12 +402,12 @@ def _write_scene_tables(ctx: RunContext) -> None:
         atomic_write_bytes(path, table_to_parquet_bytes(ctx.scene.instances_table()))
 
 
-def finalize_run(ctx: RunContext, maps: MapState, views: int) -> dict[str, float]:
-    """Extract the TSDF mesh, compute the geometry metrics against the ground truth, draw the maps."""
+def finalize_run(ctx: RunContext, maps: MapState, views: int, iterations: int) -> dict[str, float]:
+    """Extract the TSDF mesh, compute the metrics (geometry against the ground truth, coverage, planning), draw the maps."""
     import open3d as o3d
 
     from scanfleet.metrics import Metric, geometry_metrics, metrics_dict, metrics_table, sample_mesh_points
-    from scanfleet.plots import save_occupancy_topdown
+    from scanfleet.plots import save_occupancy_topdown, save_run_topdown
 
     cfg = ctx.config
     mesh = maps.tsdf.extract_mesh()
@@ -335,11 +425,70 @@ def finalize_run(ctx: RunContext, maps: MapState, views: int) -> dict[str, float
     counts = maps.occupancy.counts()
     metrics += [
         Metric("views", views, "count", "views captured over all robots"),
+        Metric("iterations", iterations, "count", "iterations of the loop"),
         Metric("tsdf_mesh_triangles", len(mesh.triangles), "count", "triangles of the TSDF mesh"),
         Metric("occupancy_free_cells", counts["free"], "count", "free cells of the occupancy grid"),
         Metric("occupancy_occupied_cells", counts["occupied"], "count", "occupied cells of the occupancy grid"),
     ]
+    metrics += _planning_metrics(ctx, iterations)
+    if ctx.scene is not None and cfg.capture.source in ("planner", "sweep", "trajectory"):
+        metrics += _coverage_over_time(ctx, iterations)
     table = metrics_table(metrics)
     ctx.store.write_final_table("metrics", table)
     save_occupancy_topdown(maps.occupancy, ctx.store.final_dir / "occupancy_topdown.png", camera_height=cfg.robot.camera_height)
+    save_run_topdown(ctx.store, iterations, maps.occupancy, ctx.store.final_dir / "topdown.png",
+                     floor_z=ctx.floor_z, camera_height=cfg.robot.camera_height, title=f"{ctx.store.run_id}")
     return metrics_dict(table)
+
+
+def _planning_metrics(ctx: RunContext, iterations: int) -> list:
+    """T_GP (total planning time) and path lengths per robot and in total, from the stored planner outputs."""
+    from scanfleet.metrics import Metric
+
+    t_gp, found, last_robots = 0.0, False, None
+    for it in range(iterations):
+        for stage in ("generate_tasks", "cluster", "plan_paths"):
+            out = ctx.store.outputs(it, stage)
+            if out is None:
+                continue
+            found = True
+            times = out.table("planning_times").to_pydict()
+            t_gp += sum(sec for name, sec in zip(times["name"], times["seconds"]) if name in ("T_task", "T_colla", "T_sr"))
+            if stage == "plan_paths":
+                last_robots = out.table("robots")
+    if not found:
+        return []
+    metrics = [Metric("T_GP_s", t_gp, "s", "total planning time: T_task + T_colla + T_sr over all iterations")]
+    if last_robots is not None and ctx.config.capture.source == "planner":
+        lengths = last_robots["path_length_m"].to_numpy()
+        metrics.append(Metric("path_length_m", float(lengths.sum()), "m", "path length of all robots (P.L.)"))
+        metrics += [Metric(f"path_length_robot{r}_m", float(v), "m", f"path length of robot {r}") for r, v in enumerate(lengths)]
+    return metrics
+
+
+def _coverage_over_time(ctx: RunContext, iterations: int) -> list:
+    """Coverage of the reachable free space after each iteration (final/coverage.parquet) and at the end."""
+    from scanfleet.metrics import Metric, coverage, reachable_free_space
+
+    starts = getattr(ctx.capture, "start_viewpoints", None)
+    if starts is None:
+        first = ctx.store.outputs(0, "ingest")
+        views = first.table("viewpoints")
+        starts = np.stack([views[c].to_numpy() for c in ("x", "y", "z", "yaw", "pitch")], axis=1)
+    reachable = None
+    rows = {"iteration": [], "views": [], "coverage": []}
+    views_so_far = 0
+    for it in range(iterations):
+        fused = ctx.store.outputs(it, "update_tsdf")
+        grid = OccupancyGrid.from_table(fused.table("occupancy_cells"), ctx.config.occupancy)
+        if reachable is None:
+            reachable = reachable_free_space(ctx.scene, grid, starts, ctx.config.robot.camera_height)
+        views_so_far += ctx.store.outputs(it, "ingest").table("viewpoints").num_rows
+        rows["iteration"].append(it)
+        rows["views"].append(views_so_far)
+        rows["coverage"].append(coverage(grid, reachable))
+    ctx.store.write_final_table("coverage", pa.table({"iteration": pa.array(rows["iteration"], pa.int32()),
+                                                      "views": pa.array(rows["views"], pa.int32()),
+                                                      "coverage": pa.array(rows["coverage"], pa.float64())}))
+    return [Metric("coverage", rows["coverage"][-1] if rows["coverage"] else float("nan"), "ratio",
+                   "share of the reachable free space (camera band) observed at the end")]

@@ -50,3 +50,52 @@ def save_occupancy_topdown(grid: OccupancyGrid, path: Path, camera_height: float
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+ROBOT_COLORS = ("tab:red", "tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:olive")
+
+
+def save_run_topdown(store, iterations: int, grid: OccupancyGrid, path: Path, floor_z: float = 0.0,
+                     camera_height: float = 1.0, title: str = "") -> Path:
+    """Write a PNG of a run from above: occupancy, the last frontiers and tasks, each robot's path and views in its colour."""
+    fig, ax = plt.subplots(figsize=(9, 7), dpi=100)
+    draw_occupancy(ax, grid, floor_z + 0.1, floor_z + camera_height + 0.3)
+    paths: dict[int, list[np.ndarray]] = {}
+    views: dict[int, list[np.ndarray]] = {}
+    last_frontiers = last_tasks = None
+    for it in range(iterations):
+        ingest = store.outputs(it, "ingest")
+        if ingest is not None:
+            v = ingest.table("viewpoints")
+            for r in np.unique(v["robot"].to_numpy()):
+                sel = v["robot"].to_numpy() == r
+                views.setdefault(int(r), []).append(np.stack([v["x"].to_numpy()[sel], v["y"].to_numpy()[sel]], axis=1))
+        planned = store.outputs(it, "plan_paths")
+        if planned is not None:
+            t = planned.table("trajectories")
+            for r in np.unique(t["robot"].to_numpy()):
+                sel = t["robot"].to_numpy() == r
+                paths.setdefault(int(r), []).append(np.stack([t["x"].to_numpy()[sel], t["y"].to_numpy()[sel]], axis=1))
+        generated = store.outputs(it, "generate_tasks")
+        if generated is not None:
+            last_frontiers, last_tasks = generated.table("frontiers"), generated.table("tasks")
+    if last_frontiers is not None and last_frontiers.num_rows:
+        ax.scatter(last_frontiers["x"].to_numpy(), last_frontiers["y"].to_numpy(), s=2, c="gold", label="frontiers (last)")
+    if last_tasks is not None and last_tasks.num_rows:
+        ax.scatter(last_tasks["x"].to_numpy(), last_tasks["y"].to_numpy(), marker="*", s=80, c="magenta",
+                   edgecolors="k", linewidths=0.5, label="tasks (last)", zorder=4)
+    for r in sorted(set(paths) | set(views)):
+        color = ROBOT_COLORS[r % len(ROBOT_COLORS)]
+        for segment in paths.get(r, []):
+            ax.plot(segment[:, 0], segment[:, 1], "-", color=color, lw=1.5)
+        if views.get(r):
+            pts = np.concatenate(views[r])
+            ax.scatter(pts[:, 0], pts[:, 1], s=6, color=color, label=f"robot {r} views")
+            ax.scatter(pts[:1, 0], pts[:1, 1], s=60, marker="o", facecolors="none", edgecolors=color, linewidths=2)
+    ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
+    ax.set_title(title or "run from above")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path

@@ -197,6 +197,61 @@ TRAJECTORIES = _schema(
     "executed trajectory of each robot in this iteration, sampled in time",
 )
 
+FRONTIER_CELLS = _schema(
+    [
+        _f("i", pa.int32(), "cell", "grid"),
+        _f("j", pa.int32(), "cell", "grid"),
+        _f("k", pa.int32(), "cell", "grid"),
+        _f("frontier", pa.bool_(), doc="whether the cell is a frontier cell"),
+        _f("label", pa.int64(), doc="frontier cluster id, -1 for none"),
+        _f("member_index", pa.int32(), doc="position of the cell in its cluster's cell list, -1 for none"),
+        _f("visits", pa.uint8(), doc="times a viewpoint of the cell's cluster was reached"),
+    ],
+    "planner state: every cell that is a frontier or was visited (grid geometry, next id, band in the metadata)",
+)
+
+FRONTIER_CLUSTERS = _schema(
+    [
+        _f("cluster_id", pa.int64()),
+        _f("cx", pa.float64(), "m", "world", "cluster centre"),
+        _f("cy", pa.float64(), "m", "world"),
+        _f("cz", pa.float64(), "m", "world"),
+        _f("has_viewpoint", pa.bool_()),
+        _f("x", pa.float64(), "m", "world", "cached best viewpoint"),
+        _f("y", pa.float64(), "m", "world"),
+        _f("z", pa.float64(), "m", "world"),
+        _f("yaw", pa.float64(), "rad", "world"),
+        _f("pitch", pa.float64(), "rad", "world"),
+        _f("gain", pa.float64(), "cells"),
+        _f("candidates_key", pa.binary(), doc="which candidate viewpoints were valid when the viewpoint was chosen", nullable=True),
+        _f("pending", pa.bool_(), doc="to be rebuilt at the next update (visited)"),
+    ],
+    "planner state: frontier clusters with their cached viewpoints",
+)
+
+ROBOTS = _schema(
+    [
+        _f("robot", pa.int32()),
+        _f("x", pa.float64(), "m", "world", "camera position"),
+        _f("y", pa.float64(), "m", "world"),
+        _f("z", pa.float64(), "m", "world"),
+        _f("yaw", pa.float64(), "rad", "world"),
+        _f("pitch", pa.float64(), "rad", "world"),
+        _f("time_s", pa.float64(), "s", doc="robot clock since the start of the run"),
+        _f("path_length_m", pa.float64(), "m", doc="distance driven since the start of the run"),
+    ],
+    "state of each robot after the iteration's motion",
+)
+
+PLANNING_TIMES = _schema(
+    [
+        _f("name", pa.string(), doc="T_task, T_colla or T_sr (the paper's names) or a part of them"),
+        _f("robot", pa.int32(), doc="robot for per-robot times (T_sr), -1 otherwise"),
+        _f("seconds", pa.float64(), "s"),
+    ],
+    "planning times measured when the stage was computed",
+)
+
 ARTIFACTS: dict[str, pa.Schema] = {
     "frames": FRAMES,
     "viewpoints": VIEWPOINTS,
@@ -211,6 +266,10 @@ ARTIFACTS: dict[str, pa.Schema] = {
     "assignment": ASSIGNMENT,
     "tours": TOURS,
     "trajectories": TRAJECTORIES,
+    "frontier_cells": FRONTIER_CELLS,
+    "frontier_clusters": FRONTIER_CLUSTERS,
+    "robots": ROBOTS,
+    "planning_times": PLANNING_TIMES,
 }
 
 

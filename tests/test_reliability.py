@@ -22,18 +22,28 @@ from scanfleet.store import RunStore
 SMOKE = {"capture.view_budget": 36}
 
 
+MEASURED = ("planning_times",)  # wall-clock measurements: the only artifacts that differ between identical runs
+
+
 def _artifact_hashes(run_dir: Path) -> dict[str, str]:
-    """Content hashes of every stage output and final table (the markers record them)."""
+    """Content hashes of every stage output and final table, but the measured planning times (and T_GP)."""
     import json
 
+    from scanfleet.metrics import metrics_dict
     from scanfleet.store import sha256_file
 
     hashes = {}
     for marker in sorted(run_dir.glob("iter_*/*/_done.json")):
         for name, digest in json.loads(marker.read_text())["outputs"].items():
-            hashes[f"{marker.parent.relative_to(run_dir)}/{name}"] = digest
+            if name not in MEASURED:
+                hashes[f"{marker.parent.relative_to(run_dir)}/{name}"] = digest
     for path in sorted((run_dir / "final").glob("*.parquet")):
-        hashes[f"final/{path.name}"] = sha256_file(path)
+        if path.name == "metrics.parquet":
+            values = metrics_dict(pq.read_table(path))
+            values.pop("T_GP_s", None)
+            hashes["final/metrics"] = json.dumps(values, sort_keys=True)
+        else:
+            hashes[f"final/{path.name}"] = sha256_file(path)
     return hashes
 
 
@@ -48,7 +58,7 @@ def test_two_runs_with_the_same_seed_give_identical_artifacts(tmp_path, referenc
     summary, hashes = reference_run
     again = run_reconstruction(build_config("smoke", overrides=SMOKE), tmp_path, progress=False)
     assert _artifact_hashes(again.run_dir) == hashes
-    assert again.metrics == summary.metrics
+    assert {k: v for k, v in again.metrics.items() if k != "T_GP_s"} == {k: v for k, v in summary.metrics.items() if k != "T_GP_s"}
 
 
 def _kill_and_resume(tmp_path: Path, delay: float) -> dict[str, str]:

@@ -260,3 +260,68 @@ def frontiers_table(state: FrontierState) -> pa.Table:
     return make_table("frontiers", {
         "cluster": cluster, "i": cells[:, 0], "j": cells[:, 1], "k": cells[:, 2],
         "x": centres[:, 0], "y": centres[:, 1], "z": centres[:, 2]})
+
+
+def frontier_state_tables(state: FrontierState) -> tuple[pa.Table, pa.Table]:
+    """The whole frontier state as (`frontier_cells`, `frontier_clusters`) tables, so a run can resume exactly."""
+    visits = state.visits if state.visits is not None else np.zeros(state.shape, np.uint8)
+    keep = state.mask | (state.label >= 0) | (visits > 0)
+    idx = np.argwhere(keep)
+    order = np.lexsort((idx[:, 2], idx[:, 1], idx[:, 0]))
+    idx = idx[order]
+    t = tuple(idx.T)
+    member = np.full(state.shape, -1, np.int32)
+    for c in state.clusters.values():
+        member[tuple(c.cells.T)] = np.arange(len(c.cells), dtype=np.int32)
+    meta = {"shape": ",".join(map(str, state.shape)), "origin": ",".join(repr(float(v)) for v in state.origin),
+            "resolution": repr(float(state.resolution)), "k_range": ",".join(map(str, state.k_range)),
+            "next_id": str(state.next_id), "has_visits": str(state.visits is not None).lower()}
+    cells = make_table("frontier_cells", {"i": idx[:, 0].astype(np.int32), "j": idx[:, 1].astype(np.int32),
+                                          "k": idx[:, 2].astype(np.int32), "frontier": state.mask[t], "label": state.label[t].astype(np.int64),
+                                          "member_index": member[t], "visits": visits[t]}, meta)
+    ids = sorted(state.clusters)
+    rows: dict[str, list] = {k: [] for k in ("cluster_id", "cx", "cy", "cz", "has_viewpoint", "x", "y", "z", "yaw", "pitch",
+                                             "gain", "candidates_key", "pending")}
+    for cid in ids:
+        c = state.clusters[cid]
+        vp = c.viewpoint if c.viewpoint is not None else np.full(5, np.nan)
+        for k, v in zip(("cluster_id", "cx", "cy", "cz", "has_viewpoint", "x", "y", "z", "yaw", "pitch", "gain", "candidates_key", "pending"),
+                        (cid, *c.centre, c.viewpoint is not None, *vp, c.gain, c.candidates_key, cid in state.pending)):
+            rows[k].append(v)
+    clusters = make_table("frontier_clusters", rows) if ids else empty_table("frontier_clusters")
+    return cells, clusters
+
+
+def frontier_state_from_tables(cells: pa.Table, clusters: pa.Table) -> FrontierState:
+    """Rebuild the exact frontier state from `frontier_state_tables` output."""
+    from scanfleet.schema import table_metadata
+
+    meta = table_metadata(cells)
+    shape = tuple(int(v) for v in meta["shape"].split(","))
+    state = FrontierState(shape=shape, origin=np.array([float(v) for v in meta["origin"].split(",")]),
+                          resolution=float(meta["resolution"]), k_range=tuple(int(v) for v in meta["k_range"].split(",")),
+                          mask=np.zeros(shape, bool), label=np.full(shape, -1, np.int32),
+                          visits=np.zeros(shape, np.uint8) if meta.get("has_visits") == "true" else None,
+                          next_id=int(meta["next_id"]))
+    if cells.num_rows:
+        t = (cells["i"].to_numpy(), cells["j"].to_numpy(), cells["k"].to_numpy())
+        state.mask[t] = cells["frontier"].to_numpy(zero_copy_only=False)
+        state.label[t] = cells["label"].to_numpy()
+        if state.visits is not None:
+            state.visits[t] = cells["visits"].to_numpy()
+    ijk = np.stack([cells["i"].to_numpy(), cells["j"].to_numpy(), cells["k"].to_numpy()], axis=1) if cells.num_rows else np.zeros((0, 3), int)
+    labels = cells["label"].to_numpy() if cells.num_rows else np.zeros(0, np.int64)
+    member_index = cells["member_index"].to_numpy() if cells.num_rows else np.zeros(0, np.int32)
+    d = clusters.to_pydict()
+    for row in range(clusters.num_rows):
+        cid = int(d["cluster_id"][row])
+        sel = np.flatnonzero(labels == cid)
+        members = ijk[sel[np.argsort(member_index[sel])]].astype(np.int64)
+        vp = np.array([d[k][row] for k in ("x", "y", "z", "yaw", "pitch")]) if d["has_viewpoint"][row] else None
+        state.clusters[cid] = FrontierCluster(
+            cluster_id=cid, cells=members, centre=np.array([d["cx"][row], d["cy"][row], d["cz"][row]]),
+            box_min=members.min(axis=0), box_max=members.max(axis=0), viewpoint=vp, gain=float(d["gain"][row]),
+            candidates_key=d["candidates_key"][row])
+        if d["pending"][row]:
+            state.pending.add(cid)
+    return state

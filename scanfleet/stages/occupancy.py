@@ -80,10 +80,16 @@ class OccupancyGrid:
         if not len(hits):
             log.warning("frame %d of robot %d has no valid depth; the occupancy grid is unchanged", frame.frame_index, frame.robot)
             return
-        hit_flat = self._flat_unique(self.world_to_cell(hits))
+        hit_cells = self.world_to_cell(hits)
+        inside_hits = self.inside(hit_cells)
+        origin_inside = bool(self.inside(self.world_to_cell(origin[None]))[0])
+        if origin_inside:  # the grid is a box: rays between points inside it stay inside, no per-sample check
+            hits, hit_cells = hits[inside_hits], hit_cells[inside_hits]
+        hit_flat = np.unique(self._flat(hit_cells[self.inside(hit_cells)] if not origin_inside else hit_cells))
         # a scratch mask over the grid instead of np.unique: linear in the samples, no sort
         scratch = np.zeros(self.log_odds.size, bool)
-        scratch[self._flat_inside(self._ray_cells(origin, hits))] = True
+        samples = self._ray_cells(origin, hits)
+        scratch[self._flat(samples) if origin_inside else self._flat_inside(samples)] = True
         scratch[hit_flat] = False
         miss_flat = np.flatnonzero(scratch)
         lo = self.log_odds.reshape(-1)
@@ -121,6 +127,12 @@ class OccupancyGrid:
             cells.append(np.floor(start_cells + unit[ray] * t[k, None]).astype(np.int32))
         return np.concatenate(cells) if cells else np.zeros((0, 3), np.int32)
 
+    def _flat(self, cells: np.ndarray) -> np.ndarray:
+        """Flat indices of cells known to lie inside the grid."""
+        nx, ny, nz = self.shape
+        c = cells.astype(np.int64, copy=False)
+        return (c[:, 0] * ny + c[:, 1]) * nz + c[:, 2]
+
     def _flat_inside(self, cells: np.ndarray) -> np.ndarray:
         cells = cells[self.inside(cells)]
         return np.ravel_multi_index(cells.T, self.shape) if len(cells) else np.zeros(0, np.int64)
@@ -133,7 +145,9 @@ class OccupancyGrid:
     def to_table(self) -> pa.Table:
         """Snapshot of the observed cells (schema `occupancy_cells`), grid geometry in the metadata."""
         meta = {"origin": ",".join(repr(float(v)) for v in self.origin), "resolution": repr(float(self.resolution)),
-                "shape": ",".join(str(s) for s in self.shape), "unit": "m", "frame": "world"}
+                "shape": ",".join(str(s) for s in self.shape), "unit": "m", "frame": "world",
+                "changed_box": "" if self.changed_box is None else
+                ",".join(str(int(v)) for v in np.concatenate(self.changed_box))}
         flat = np.flatnonzero(self.observed.reshape(-1))
         if not len(flat):
             return empty_table("occupancy_cells", meta)
@@ -156,6 +170,9 @@ class OccupancyGrid:
         if abs(resolution - cfg.resolution) > 1e-9:
             raise StoreError(f"occupancy snapshot has resolution {resolution} but the config asks for {cfg.resolution}")
         grid = cls(origin, shape, cfg)
+        if meta.get("changed_box"):
+            box = np.array([int(v) for v in meta["changed_box"].split(",")])
+            grid.changed_box = (box[:3], box[3:])
         if table.num_rows:
             flat = np.ravel_multi_index((table["i"].to_numpy(), table["j"].to_numpy(), table["k"].to_numpy()), shape)
             grid.log_odds.reshape(-1)[flat] = table["log_odds"].to_numpy()
@@ -163,9 +180,10 @@ class OccupancyGrid:
         return grid
 
 
-def auto_ray_stride(fx: float, resolution: float, max_range: float = 5.0) -> int:
-    """Pixel stride at which neighbouring rays are about one cell apart at max range (at least 1)."""
-    return max(1, int(fx * resolution / max_range))
+def auto_ray_stride(fx: float, resolution: float, distance: float = 3.0) -> int:
+    """Pixel stride at which neighbouring rays are about one cell apart at `distance` metres (at least 1);
+    farther cells that a frame's rays skip are filled by the neighbouring frames."""
+    return max(1, int(fx * resolution / distance))
 
 
 def update_occupancy(grid: OccupancyGrid, frames: list[Frame]) -> OccupancyGrid:

@@ -79,29 +79,29 @@ class TsdfMap:
         if only_touched:
             keys = np.unique(np.concatenate(self.touched_blocks), axis=0) if self.touched_blocks else np.zeros((0, 3), np.int32)
             self.touched_blocks = []
-            if not len(keys):
-                return empty_table("tsdf_voxels", meta)
-            buf_t, found = hashmap.find(o3c.Tensor(keys.astype(np.int32)))
-            bufs = buf_t.numpy().astype(np.int64)[found.numpy()]
         else:
-            if hashmap.size() == 0:
-                return empty_table("tsdf_voxels", meta)
-            bufs = hashmap.active_buf_indices().numpy().astype(np.int64)
+            keys = hashmap.key_tensor().numpy()[hashmap.active_buf_indices().numpy()] if hashmap.size() else np.zeros((0, 3), np.int32)
+            keys = np.unique(keys, axis=0)
+        if not len(keys):
+            return empty_table("tsdf_voxels", meta)
+        # blocks in sorted key order, voxels in block order: a deterministic row order without a sort of the voxels
+        buf_t, found = hashmap.find(o3c.Tensor(np.ascontiguousarray(keys, dtype=np.int32)))
+        found = found.numpy()
+        keys = keys[found]
+        bufs = buf_t.numpy().astype(np.int64)[found]
         r = self.cfg.block_resolution
         n = r**3
         flat = (bufs[:, None] * n + np.arange(n)[None, :]).reshape(-1)
         weight = self.grid.attribute("weight").reshape((-1,)).numpy()[flat]
         keep = weight > 0
         flat, weight = flat[keep], weight[keep]
-        buf, local = np.divmod(flat, n)
+        block_of = np.repeat(np.arange(len(bufs)), n)[keep]
+        local = flat - bufs[block_of] * n
         lz, rem = np.divmod(local, r * r)
         ly, lx = np.divmod(rem, r)
-        block_keys = hashmap.key_tensor().numpy()[buf]
-        ijk = block_keys.astype(np.int64) * r + np.stack([lx, ly, lz], axis=1)
+        ijk = keys[block_of].astype(np.int32) * r + np.stack([lx, ly, lz], axis=1).astype(np.int32)
         tsdf = self.grid.attribute("tsdf").reshape((-1,)).numpy()[flat]
         color = self.grid.attribute("color").reshape((-1, 3)).numpy()[flat]
-        order = np.lexsort((ijk[:, 0], ijk[:, 1], ijk[:, 2]))  # deterministic row order
-        ijk, tsdf, color, weight = ijk[order], tsdf[order], color[order], weight[order]
         return make_table("tsdf_voxels", {
             "ix": ijk[:, 0].astype(np.int32), "iy": ijk[:, 1].astype(np.int32), "iz": ijk[:, 2].astype(np.int32),
             "tsdf": tsdf.astype(np.float32), "weight": weight.astype(np.float32),

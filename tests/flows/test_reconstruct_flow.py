@@ -40,7 +40,7 @@ def test_prefect_flow_smoke_run_writes_every_artifact_and_reruns_from_cache(tmp_
     assert all(not row["cache_hit"] for row in _timings(run_dir))
 
     again = reconstruct_flow(cfg.to_dict(), str(tmp_path), None, False, False)
-    assert again["stages_recomputed"] == 0 and again["metrics"] == result["metrics"]
+    assert again["stages_recomputed"] == 0 and again["metrics"] == result["metrics"]  # T_GP too: the stored times
     assert all(row["cache_hit"] for row in _timings(run_dir))
 
 
@@ -50,8 +50,9 @@ def test_changing_one_stage_config_recomputes_only_that_stage(tmp_path):
     changed = build_config("smoke", overrides={"capture.view_budget": 24, "tsdf.voxel_size": 0.06})
     second = run_reconstruction(changed, tmp_path, progress=False)
     assert second.run_id != first.run_id
-    rows = _timings(second.run_dir)
-    assert {r["stage"] for r in rows if r["cache_hit"]} == {"ingest"}
+    rows = [r for r in _timings(second.run_dir) if not r["stage"].startswith("T_")]
+    # the planner reads only the occupancy grid, which a TSDF setting does not change: its plans are reused
+    assert {r["stage"] for r in rows if r["cache_hit"]} == {"ingest", "generate_tasks", "cluster", "plan_paths"}
     assert {r["stage"] for r in rows if not r["cache_hit"]} == {"update_tsdf"}
 
 

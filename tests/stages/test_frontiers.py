@@ -147,3 +147,32 @@ def test_frontiers_that_stay_after_repeated_visits_are_dropped():
     assert not state.clusters and state.n_cells == len(cells)  # still frontier cells, but no longer clustered
     state = update_frontiers(grid, state, FrontierConfig(min_cluster_size=5, max_visits=0), full=True)
     assert len(state.clusters) == 1  # max_visits=0 keeps them
+
+
+def test_frontier_state_tables_round_trip_exactly():
+    """A resumed run rebuilds the frontier state, cached viewpoints and visits included, from its tables."""
+    import numpy as np
+
+    from scanfleet.config import FrontierConfig, OccupancyConfig
+    from scanfleet.stages.frontiers import frontier_state_from_tables, frontier_state_tables, record_visits, update_frontiers
+    from scanfleet.stages.occupancy import OccupancyGrid
+
+    cfg = OccupancyConfig(resolution=0.1, margin=0.0)
+    grid = OccupancyGrid.for_bounds(np.zeros(3), np.array([4.0, 4.0, 2.0]), cfg)
+    grid.observed[:20, :25, :] = True
+    grid.log_odds[5:7, 5:15, :] = 3.0
+    grid.changed_box = (np.zeros(3, int), np.array(grid.shape) - 1)
+    state = update_frontiers(grid, None, FrontierConfig(min_cluster_size=3))
+    assert state.clusters
+    first = sorted(state.clusters)[0]
+    state.clusters[first].viewpoint = np.array([1.0, 2.0, 1.0, 0.5, 0.0])
+    state.clusters[first].gain = 7.0
+    state.clusters[first].candidates_key = b"\x01\x02"
+    record_visits(state, [first])
+    back = frontier_state_from_tables(*frontier_state_tables(state))
+    assert np.array_equal(back.mask, state.mask) and np.array_equal(back.label, state.label)
+    assert np.array_equal(back.visits, state.visits) and back.pending == state.pending and back.next_id == state.next_id
+    for cid, c in state.clusters.items():
+        b = back.clusters[cid]
+        assert np.array_equal(b.cells, c.cells) and np.allclose(b.centre, c.centre)
+        assert (b.viewpoint is None) == (c.viewpoint is None) and b.gain == c.gain and b.candidates_key == c.candidates_key
