@@ -17,6 +17,7 @@ Pair counts, stated honestly:
 - "composited": pairs that actually enter the compositing (alpha >= 1/255, before termination).
 "autograd" is the same tiled image model differentiated by plain autograd (no custom backward, no chunks,
 no early exit), to show what the hand-written backward buys.
+Times are medians ("best" = fastest run; on a shared machine the median can be far off).
 Throughput is given as alpha>=1/255 pairs per second of forward+backward (comparable to the NOTES.md
 prototype's 1.5 M pairs/s) and as evaluated pairs per second.
 """
@@ -72,8 +73,8 @@ def camera(width: int, height: int, device: str = "cpu"):
     return torch.eye(4, device=device), K
 
 
-def time_fwd_bwd(render, params, repeats: int, sync=None) -> float:
-    """Median seconds of render() + backward of loss = sum(rgb) + 0.1 sum(depth) + sum(alpha), after one warm-up."""
+def time_fwd_bwd(render, params, repeats: int, sync=None) -> tuple[float, float]:
+    """(median, best) seconds of render() + backward of loss = sum(rgb) + 0.1 sum(depth) + sum(alpha), after a warm-up."""
     times = []
     for _ in range(repeats + 1):
         for p in params:
@@ -85,7 +86,7 @@ def time_fwd_bwd(render, params, repeats: int, sync=None) -> float:
         if sync:
             sync()
         times.append(time.perf_counter() - t0)
-    return statistics.median(times[1:])  # first run warms up
+    return statistics.median(times[1:]), min(times[1:])  # the first run warms up
 
 
 def significant_pairs(params, viewmat, K, width, height, tile_size: int = 8) -> int:
@@ -160,7 +161,7 @@ def main():
     if not args.quick:
         configs += [(160, 120, 50_000), (320, 240, 10_000), (320, 240, 50_000)]
     opts = dict(tile_size=args.tile_size, chunk_size=args.chunk_size, tile_group=args.tile_group)
-    header = (f"{'image':>8} {'N':>6} | {'torch ms':>9} | {'autograd':>8} | {'dense ms':>9} {'ratio':>6} | {'alpha>=1/255':>12} "
+    header = (f"{'image':>8} {'N':>6} | {'torch ms':>9} {'best':>6} | {'autograd':>8} | {'dense ms':>9} {'ratio':>6} | {'alpha>=1/255':>12} "
               f"{'evaluated':>10} {'composited':>10} | {'M sig/s':>8} {'M eval/s':>8} | {'gsplat ms':>9}")
     log.info(header)
     log.info("-" * len(header))
@@ -172,12 +173,12 @@ def main():
         with torch.no_grad():
             info = rasterize(*params, viewmat, K, width, height, backend="torch", collect_stats=True, **opts)[3]
         sig = significant_pairs(params, viewmat, K, width, height)
-        t_torch = time_fwd_bwd(lambda: rasterize(*params, viewmat, K, width, height, backend="torch", **opts), params, args.repeats)
-        t_auto = time_fwd_bwd(lambda: rasterize_tiles_autograd(*params, viewmat, K, width, height, args.tile_size), params,
+        t_torch, best_torch = time_fwd_bwd(lambda: rasterize(*params, viewmat, K, width, height, backend="torch", **opts), params, args.repeats)
+        t_auto, _ = time_fwd_bwd(lambda: rasterize_tiles_autograd(*params, viewmat, K, width, height, args.tile_size), params,
                               max(1, args.repeats // 2))
         dense_bytes = DENSE_BYTES_PER_PAIR * width * height * n
         if dense_bytes <= args.dense_limit_gb * 1024**3:
-            t_dense = time_fwd_bwd(lambda: rasterize_dense(*params, viewmat, K, width, height), params, 1)
+            t_dense, _ = time_fwd_bwd(lambda: rasterize_dense(*params, viewmat, K, width, height), params, 1)
             dense_txt = f"{t_dense * 1e3:9.1f} {t_dense / t_torch:6.1f}"
         else:
             dense_txt = f"{'> %.0f GB' % (dense_bytes / 1024**3):>9} {'-':>6}"
@@ -185,11 +186,11 @@ def main():
         if torch.cuda.is_available() and rz.gsplat_available():
             cuda_params = [p.detach().cuda().requires_grad_(True) for p in params]
             vm_c, K_c = viewmat.cuda(), K.cuda()
-            t_gs = time_fwd_bwd(lambda: rasterize(*cuda_params, vm_c, K_c, width, height, backend="gsplat"), cuda_params,
+            t_gs, _ = time_fwd_bwd(lambda: rasterize(*cuda_params, vm_c, K_c, width, height, backend="gsplat"), cuda_params,
                                 args.repeats, sync=torch.cuda.synchronize)
             gs_txt = f"{t_gs * 1e3:9.2f}"
         log.info(
-            f"{width}x{height:<4} {n:>6} | {t_torch * 1e3:9.1f} | {t_auto * 1e3:8.1f} | {dense_txt} | {sig:>12,} {info['evaluated_pairs']:>10,} "
+            f"{width}x{height:<4} {n:>6} | {t_torch * 1e3:9.1f} {best_torch * 1e3:6.1f} | {t_auto * 1e3:8.1f} | {dense_txt} | {sig:>12,} {info['evaluated_pairs']:>10,} "
             f"{info['composited_pairs']:>10,} | {sig / t_torch / 1e6:8.2f} {info['evaluated_pairs'] / t_torch / 1e6:8.2f} | {gs_txt}"
         )
     if not torch.cuda.is_available():

@@ -614,22 +614,28 @@ class _TileRasterFunction(torch.autograd.Function):
         grad_acc = grad_acc.contiguous()
         # Per pixel: sum_j w_j G.f_j + T_N dL/dT_N over all pairs; decreases as pairs are visited.
         remaining = (grad_acc * acc).sum(-1) + t_final * grad_t_final
-        n_pairs = rows.shape[0]
         tril = torch.tril(torch.ones(ctx.chunk_size, ctx.chunk_size, dtype=dtype, device=device))
         pieces = []
         for tiles, records in ctx.groups:
             g_t = grad_acc.index_select(0, tiles).transpose(1, 2).contiguous()
             _group_backward(records, g_t, remaining.index_select(0, tiles), basis_t, tril, pieces)
         ctx.groups = None
-        grad_coef = torch.zeros(n_pairs + 1, 6, dtype=dtype, device=device)
-        grad_feat = torch.zeros(n_pairs + 1, acc.shape[-1], dtype=dtype, device=device)
-        if pieces:
-            index = torch.cat([p[0] for p in pieces])  # padding slots all write the padding row (dropped)
-            grad_coef.index_copy_(0, index, torch.cat([p[1] for p in pieces]))
-            grad_feat.index_copy_(0, index, torch.cat([p[2] for p in pieces]))
+        if not pieces:
+            return torch.zeros(ctx.n_visible, rows.shape[1], dtype=dtype, device=device), None, None, None, None
+        # Chain rule straight from the visited slots to the Gaussians. Padding slots (the extra last row) have
+        # alpha = 0, hence exactly zero gradients; they land on a dummy Gaussian that is dropped.
+        index = torch.cat([p[0] for p in pieces])
+        pad_rows = torch.zeros(1, rows.shape[1], dtype=dtype, device=device)
+        pad_rows[0, 5] = 1.0  # opacity 1 of the padding row: no division by zero
+        zero = torch.zeros(1, dtype=dtype, device=device)
+        slot_rows = torch.cat([rows, pad_rows]).index_select(0, index)
+        slot_mx = torch.cat([mx, zero]).index_select(0, index)
+        slot_my = torch.cat([my, zero]).index_select(0, index)
+        slot_gaussian = torch.cat([ctx.pair_gaussian, ctx.pair_gaussian.new_full((1,), ctx.n_visible)]).index_select(0, index)
         grad_packed = _pair_tables_backward(
-            grad_coef[:-1], grad_feat[:-1], rows, mx, my, ctx.pair_gaussian, ctx.n_visible
-        )
+            torch.cat([p[1] for p in pieces]), torch.cat([p[2] for p in pieces]), slot_rows, slot_mx, slot_my,
+            slot_gaussian, ctx.n_visible + 1,
+        )[:-1]
         return grad_packed, None, None, None, None
 
 
