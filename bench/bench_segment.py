@@ -49,7 +49,7 @@ def main() -> None:
     from scanfleet.segment_metrics import gt_point_instances, instance_metrics, object_sizes
     from scanfleet.stages.proposals import SimDetector, categories_from_instances_table, propose_frames
     from scanfleet.stages.segment import point_instance_array, save_instance_topdown, segment, surface_points_from_frames
-    from scanfleet.stages.segment_config import SegmentConfig
+    from scanfleet.config import SegmentConfig
     from scanfleet.stages.tsdf import TsdfMap
     from scanfleet.stages.vocabulary import load_vocabulary
 

@@ -31,6 +31,7 @@ from scanfleet.stages import tsdf as tsdf_module
 from scanfleet.stages.ingest import ingest
 from scanfleet.stages.occupancy import OccupancyGrid, update_occupancy
 from scanfleet.stages.tsdf import TsdfMap, mesh_to_tables, update_tsdf
+from scanfleet.perception import SemanticState, segment_stage, segmentation_available
 from scanfleet.planning import (PlannerState, budget_views, cluster_stage, generate_tasks_stage, plan_paths_stage,
                                 planning_time_rows, robot_states, robots_table)
 from scanfleet.store import RunStore, StageOutputs, code_version, run_stage, sha256_bytes, table_to_parquet_bytes
@@ -306,6 +307,11 @@ def run_reconstruction(config: RunConfig, out_dir: str | Path = "runs", run_id: 
         _write_scene_tables(ctx)
     maps = new_maps(ctx)
     planner = PlannerState()
+    semantics = SemanticState()
+    segmenting = segmentation_available(ctx)
+    if not segmenting:
+        log.info("no segmentation: the simulated detector needs a scene and segment.proposer='clip' needs weights")
+    previous_segment_key = ""
     plan = config.capture.source in ("planner", "replay")
     autonomous = config.capture.source == "planner"
     robots = _initial_robots(ctx) if plan else None
@@ -321,6 +327,10 @@ def run_reconstruction(config: RunConfig, out_dir: str | Path = "runs", run_id: 
             fused = executor.submit("update_tsdf", update_tsdf_stage, ctx, iteration, ingested, maps, previous_key).result()
             previous_key = fused.key
             frame_index += viewpoints.num_rows
+            if segmenting:
+                segmented = executor.submit("segment", segment_stage, ctx, iteration, ingested, fused, maps, semantics,
+                                            previous_segment_key).result()
+                previous_segment_key = segmented.key
             if plan:
                 if not autonomous:  # a replay plans from where the robots really are
                     robots = _recorded_robots(robots, viewpoints)
@@ -431,6 +441,10 @@ def finalize_run(ctx: RunContext, maps: MapState, views: int, iterations: int) -
         Metric("occupancy_occupied_cells", counts["occupied"], "count", "occupied cells of the occupancy grid"),
     ]
     metrics += _planning_metrics(ctx, iterations)
+    if iterations:
+        from scanfleet.perception import segmentation_metrics
+
+        metrics += segmentation_metrics(ctx, iterations - 1)
     if ctx.scene is not None and cfg.capture.source in ("planner", "sweep", "trajectory"):
         metrics += _coverage_over_time(ctx, iterations)
     table = metrics_table(metrics)

@@ -252,6 +252,84 @@ PLANNING_TIMES = _schema(
     "planning times measured when the stage was computed",
 )
 
+SEGMENT_INSTANCES = _schema(
+    [
+        _f("iteration", pa.int32(), doc="iteration of the run that produced this table"),
+        _f("instance_id", pa.int32(), doc="3D instance id, stable across iterations (merged instances keep the older id)"),
+        _f("label", pa.string(), doc="arg max vocabulary label L_i"),
+        _f("class_id", pa.int32(), doc="class id of the label in the vocabulary file"),
+        _f("objectness", pa.float32(), "probability", doc="C^1_i: max of softmax(softmax_scale * cosine to the vocabulary)"),
+        _f("point_count", pa.int32(), "points", doc="surface points of this iteration owned by the instance"),
+        _f("voxel_count", pa.int32(), "voxels", doc="voxels the instance owns"),
+        _f("detections", pa.int32(), doc="2D proposals fused into the instance"),
+        _f("evidence", pa.float32(), "pixels", doc="sum of the fused proposals' weights (projected pixels x score)"),
+        _f("top_labels", pa.list_(pa.string()), doc="the top_k labels, best first"),
+        _f("top_scores", pa.list_(pa.float32()), "probability", doc="softmax scores of top_labels"),
+        _f("cx", pa.float32(), "m", "world", "centroid of the owned points"),
+        _f("cy", pa.float32(), "m", "world"),
+        _f("cz", pa.float32(), "m", "world"),
+        _f("size_x", pa.float32(), "m", "world", "axis-aligned extent of the owned points"),
+        _f("size_y", pa.float32(), "m", "world"),
+        _f("size_z", pa.float32(), "m", "world"),
+        _f("feature", pa.list_(pa.float32()), doc="fused unit feature f^3D_i in the vocabulary's embedding space"),
+    ],
+    "3D instances of the online open-vocabulary segmentation, with labels and objectness",
+)
+
+SEGMENT_INSTANCE_POINTS = _schema(
+    [
+        _f("point_index", pa.int32(), doc="row of the point in this iteration's surface points S"),
+        _f("x", pa.float32(), "m", "world"),
+        _f("y", pa.float32(), "m", "world"),
+        _f("z", pa.float32(), "m", "world"),
+        _f("ix", pa.int32(), "voxel", "world", "voxel index along x (position = (index + 0.5) * voxel_size)"),
+        _f("iy", pa.int32(), "voxel", "world"),
+        _f("iz", pa.int32(), "voxel", "world"),
+        _f("instance_id", pa.int32(), doc="owning instance (the one with the most detection votes in the voxel)"),
+    ],
+    "surface points S_O owned by a 3D instance (points of no instance are left out)",
+)
+
+SEGMENT_REC_INSTANCES = _schema(
+    [
+        _f("instance_id", pa.int32()),
+        _f("label", pa.string()),
+        _f("objectness", pa.float32(), "probability"),
+        _f("point_count", pa.int32(), "points", doc="their points are the instance's rows in segment_instance_points"),
+    ],
+    "reconstruction instances O_rec: instances with c_min <= objectness <= c_max",
+)
+
+SEGMENT_INSTANCE_VOXELS = _schema(
+    [
+        _f("instance_id", pa.int32()),
+        _f("ix", pa.int32(), "voxel", "world", "voxel index along x (position = (index + 0.5) * voxel_size)"),
+        _f("iy", pa.int32(), "voxel", "world"),
+        _f("iz", pa.int32(), "voxel", "world"),
+        _f("votes", pa.float32(), "detections", doc="detections of the instance that covered the voxel"),
+    ],
+    "the segmentation state: every voxel of every instance with its votes (restores SegmentState with the instances table)",
+)
+
+SEGMENT_STATE_INSTANCES = _schema(
+    [
+        _f("instance_id", pa.int32()),
+        _f("feature_sum", pa.list_(pa.float32()), doc="evidence-weighted sum of the fused proposal features"),
+        _f("evidence", pa.float64(), doc="sum of the fusion weights"),
+        _f("detections", pa.int32(), doc="number of 2D proposals fused"),
+    ],
+    "segmentation state: one row per instance (restores SegmentState with segment_instance_voxels)",
+)
+
+SURFACE_POINTS = _schema(
+    [
+        _f("x", pa.float32(), "m", "world"),
+        _f("y", pa.float32(), "m", "world"),
+        _f("z", pa.float32(), "m", "world"),
+    ],
+    "surface points S the segmentation fuses onto (0.05 m voxel centres)",
+)
+
 ARTIFACTS: dict[str, pa.Schema] = {
     "frames": FRAMES,
     "viewpoints": VIEWPOINTS,
@@ -270,6 +348,12 @@ ARTIFACTS: dict[str, pa.Schema] = {
     "frontier_clusters": FRONTIER_CLUSTERS,
     "robots": ROBOTS,
     "planning_times": PLANNING_TIMES,
+    "segment_instances": SEGMENT_INSTANCES,
+    "segment_instance_points": SEGMENT_INSTANCE_POINTS,
+    "segment_rec_instances": SEGMENT_REC_INSTANCES,
+    "segment_instance_voxels": SEGMENT_INSTANCE_VOXELS,
+    "segment_state_instances": SEGMENT_STATE_INSTANCES,
+    "surface_points": SURFACE_POINTS,
 }
 
 
@@ -290,7 +374,8 @@ def make_table(artifact: str, columns: dict[str, Any], metadata: dict[str, str] 
             arrays.append(pa.nulls(length, f.type))
             continue
         if isinstance(values, np.ndarray):
-            arrays.append(pa.array(values.astype(f.type.to_pandas_dtype(), copy=False) if pa.types.is_primitive(f.type) else values, type=f.type))
+            arrays.append(pa.array(values.astype(f.type.to_pandas_dtype(), copy=False) if pa.types.is_primitive(f.type)
+                                   else values.tolist(), type=f.type))
         else:
             arrays.append(pa.array(values, type=f.type))
         length = len(arrays[-1])

@@ -62,7 +62,7 @@ from scipy import ndimage
 
 from scanfleet.errors import ConfigError, InputError
 from scanfleet.frames import Frame
-from scanfleet.stages.segment_config import ClipProposerConfig, SegmentConfig, SimDetectorConfig
+from scanfleet.config import ClipProposerConfig, SegmentConfig, SimDetectorConfig
 from scanfleet.stages.vocabulary import Vocabulary, normalize_rows, vocabulary_from_encoder
 
 log = logging.getLogger(__name__)

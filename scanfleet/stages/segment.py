@@ -34,8 +34,8 @@ from scipy.spatial import cKDTree
 from scanfleet.errors import InputError
 from scanfleet.frames import Frame
 from scanfleet.stages.proposals import Proposal
-from scanfleet.stages.segment_config import SegmentConfig
-from scanfleet.stages.segment_schema import SEGMENT_REC_INSTANCES, make_segment_table
+from scanfleet.config import SegmentConfig
+from scanfleet.schema import SEGMENT_REC_INSTANCES, make_table
 from scanfleet.stages.vocabulary import Vocabulary, normalize_rows
 
 log = logging.getLogger(__name__)
@@ -214,16 +214,16 @@ class SegmentState:
         ids = sorted(self.instances)
         meta = {"voxel_size": repr(self.voxel_size), "next_id": str(self.next_id), "frames_seen": str(self.frames_seen),
                 "feature_dim": str(self.feature_dim)}
-        state = pa.table({
-            "instance_id": pa.array(ids, pa.int32()),
-            "feature_sum": pa.array([self.instances[i].feature_sum.astype(np.float32).tolist() for i in ids], pa.list_(pa.float32())),
-            "evidence": pa.array([self.instances[i].evidence for i in ids], pa.float64()),
-            "detections": pa.array([self.instances[i].detections for i in ids], pa.int32()),
-        }).replace_schema_metadata({**meta, "doc": "segmentation state: one row per instance (restores SegmentState)"})
+        state = make_table("segment_state_instances", {
+            "instance_id": list(ids),
+            "feature_sum": [self.instances[i].feature_sum.astype(np.float32).tolist() for i in ids],
+            "evidence": [self.instances[i].evidence for i in ids],
+            "detections": [self.instances[i].detections for i in ids],
+        }, meta)
         keys = [self.instances[i].keys for i in ids]
         all_keys = np.concatenate(keys) if keys else np.zeros(0, np.int64)
         coords = unpack_keys(all_keys)
-        voxels = make_segment_table("segment_instance_voxels", {
+        voxels = make_table("segment_instance_voxels", {
             "instance_id": np.repeat(np.asarray(ids, np.int32), [len(k) for k in keys]) if ids else np.zeros(0, np.int32),
             "ix": coords[:, 0], "iy": coords[:, 1], "iz": coords[:, 2],
             "votes": np.concatenate([self.instances[i].votes for i in ids]) if ids else np.zeros(0, np.float32),
@@ -283,7 +283,7 @@ def reconstruction_instances(instances: pa.Table, c_min: float = 0.2, c_max: flo
     sub = instances.filter(pa.array(keep))
     meta = {k.decode(): v.decode() for k, v in (instances.schema.metadata or {}).items() if k not in (b"doc", b"schema_version")}
     meta.update({"c_min": repr(c_min), "c_max": repr(c_max)})
-    return make_segment_table("segment_rec_instances", {name: sub.column(name) for name in SEGMENT_REC_INSTANCES.names}, meta)
+    return make_table("segment_rec_instances", {name: sub.column(name) for name in SEGMENT_REC_INSTANCES.names}, meta)
 
 
 # -- the stage ------------------------------------------------------------------------------------
@@ -594,7 +594,7 @@ def segment_tables(state: SegmentState, points: np.ndarray, point_keys: np.ndarr
     rows = top[:, 0] if n else np.zeros(0, int)
     c1 = probs[np.arange(n), rows] if n else np.zeros(0)
     centroid, size = _owned_boxes(points, owners, ids)
-    instances = make_segment_table("segment_instances", {
+    instances = make_table("segment_instances", {
         "iteration": np.full(n, iteration, np.int32),
         "instance_id": np.asarray(ids, np.int32),
         "label": [vocab.labels[r] for r in rows],
@@ -612,7 +612,7 @@ def segment_tables(state: SegmentState, points: np.ndarray, point_keys: np.ndarr
     }, meta)
     owned = np.flatnonzero(owners > 0)
     coords = unpack_keys(point_keys[owned])
-    instance_points = make_segment_table("segment_instance_points", {
+    instance_points = make_table("segment_instance_points", {
         "point_index": owned.astype(np.int32),
         "x": points[owned, 0], "y": points[owned, 1], "z": points[owned, 2],
         "ix": coords[:, 0], "iy": coords[:, 1], "iz": coords[:, 2],

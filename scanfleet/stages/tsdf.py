@@ -12,6 +12,7 @@ import pyarrow as pa
 from scanfleet.config import TsdfConfig
 from scanfleet.frames import DEPTH_SCALE, Frame
 from scanfleet.geometry import world_to_camera
+from scanfleet.limits import check_tsdf_capacity
 from scanfleet.schema import empty_table, make_table, table_metadata
 
 log = logging.getLogger(__name__)
@@ -22,8 +23,11 @@ _CPU = o3c.Device("CPU:0")
 class TsdfMap:
     """A VoxelBlockGrid with tsdf (float32), weight (uint16) and colour (uint16, 0-255) per voxel."""
 
-    def __init__(self, cfg: TsdfConfig):
+    def __init__(self, cfg: TsdfConfig, max_map_bytes: int | None = None):
+        """An empty map; with max_map_bytes, fusing a frame that would take it past that many bytes raises
+        ResourceLimitError (scanfleet.limits; checked before the map changes)."""
         self.cfg = cfg
+        self.max_map_bytes = max_map_bytes
         self.grid = o3d.t.geometry.VoxelBlockGrid(
             attr_names=("tsdf", "weight", "color"),
             attr_dtypes=(o3c.float32, o3c.uint16, o3c.uint16),
@@ -33,6 +37,7 @@ class TsdfMap:
             block_count=cfg.block_count,
             device=_CPU,
         )
+        check_tsdf_capacity(self, max_map_bytes)  # the preallocated block_count alone may be over the cap
         self.frames_integrated = 0
         self.touched_blocks: list[np.ndarray] = []  # block keys integrated since the last snapshot
 
@@ -48,6 +53,7 @@ class TsdfMap:
         extrinsic = o3c.Tensor(world_to_camera(frame.pose), o3c.float64)
         blocks = self.grid.compute_unique_block_coordinates(
             depth, intrinsic, extrinsic, DEPTH_SCALE, self.cfg.depth_max, self.cfg.trunc_voxels)
+        check_tsdf_capacity(self, self.max_map_bytes, incoming=blocks)
         self.grid.integrate(blocks, depth, color, intrinsic, intrinsic, extrinsic,
                             DEPTH_SCALE, self.cfg.depth_max, self.cfg.trunc_voxels)
         self.touched_blocks.append(blocks.numpy())
@@ -123,6 +129,7 @@ class TsdfMap:
         block, local = np.divmod(ijk, r)
         unique_blocks, inverse = np.unique(block, axis=0, return_inverse=True)
         keys = o3c.Tensor(unique_blocks.astype(np.int32))
+        check_tsdf_capacity(self, self.max_map_bytes, incoming=keys)
         self.grid.hashmap().activate(keys)
         buf_t, _ = self.grid.hashmap().find(keys)
         buf = buf_t.numpy().astype(np.int64)
@@ -134,9 +141,9 @@ class TsdfMap:
         self.grid.attribute("color").reshape((-1, 3))[index] = o3c.Tensor(rgb)
 
     @classmethod
-    def from_tables(cls, tables: list[pa.Table], cfg: TsdfConfig) -> "TsdfMap":
-        """Rebuild a map from a full snapshot or from deltas applied in order."""
-        tsdf_map = cls(cfg)
+    def from_tables(cls, tables: list[pa.Table], cfg: TsdfConfig, max_map_bytes: int | None = None) -> "TsdfMap":
+        """Rebuild a map from a full snapshot or from deltas applied in order (under the same cap as TsdfMap)."""
+        tsdf_map = cls(cfg, max_map_bytes=max_map_bytes)
         for table in tables:
             tsdf_map.apply_table(table)
         return tsdf_map

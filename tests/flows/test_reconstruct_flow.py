@@ -51,9 +51,10 @@ def test_changing_one_stage_config_recomputes_only_that_stage(tmp_path):
     second = run_reconstruction(changed, tmp_path, progress=False)
     assert second.run_id != first.run_id
     rows = [r for r in _timings(second.run_dir) if not r["stage"].startswith("T_")]
-    # the planner reads only the occupancy grid, which a TSDF setting does not change: its plans are reused
+    # the planner reads only the occupancy grid, which a TSDF setting does not change: its plans are reused;
+    # the segmentation fuses onto the TSDF surface, so it depends on the TSDF and is recomputed
     assert {r["stage"] for r in rows if r["cache_hit"]} == {"ingest", "generate_tasks", "cluster", "plan_paths"}
-    assert {r["stage"] for r in rows if not r["cache_hit"]} == {"update_tsdf"}
+    assert {r["stage"] for r in rows if not r["cache_hit"]} == {"update_tsdf", "segment"}
 
 
 def test_unknown_scene_is_a_clear_error_and_writes_nothing(tmp_path):

@@ -14,7 +14,7 @@ from scanfleet.stages.proposals import (ClipProposer, SimDetector, TorchImageTex
                                         depth_segments, hidden_boundary_fraction, load_open_clip, make_proposer,
                                         propose_frames)
 from scanfleet.stages.segment import segment
-from scanfleet.stages.segment_config import ClipProposerConfig, SegmentConfig, SimDetectorConfig
+from scanfleet.config import ClipProposerConfig, SegmentConfig, SimDetectorConfig
 from scanfleet.stages.vocabulary import vocabulary_from_features
 
 LABELS = ["wall", "floor", "chair", "office chair", "table", "lamp", "bed", "sofa chair", "desk", "cabinet"]

@@ -16,8 +16,8 @@ from scanfleet.stages.segment import (Instance3D, SegmentState, contact_count, m
                                       pack_voxels, point_instance_array, reconstruction_instances, reconstruction_mask,
                                       save_instance_topdown, segment, surface_points_from_frames, unpack_keys,
                                       voxel_keys, vocabulary_probabilities)
-from scanfleet.stages.segment_config import SegmentConfig, SimDetectorConfig
-from scanfleet.stages.segment_schema import make_segment_table
+from scanfleet.config import SegmentConfig, SimDetectorConfig
+from scanfleet.schema import make_table
 from scanfleet.stages.vocabulary import normalize_rows, vocabulary_from_features
 
 W, H = 40, 30
@@ -227,7 +227,7 @@ def test_objectness_is_the_max_of_the_scaled_softmax():
 
 def instances_table(objectness_values):
     n = len(objectness_values)
-    return make_segment_table("segment_instances", {
+    return make_table("segment_instances", {
         "iteration": np.zeros(n, np.int32), "instance_id": np.arange(1, n + 1, dtype=np.int32), "label": ["chair"] * n,
         "class_id": np.full(n, 2, np.int32), "objectness": np.asarray(objectness_values, np.float32),
         "point_count": np.full(n, 10, np.int32), "voxel_count": np.full(n, 10, np.int32), "detections": np.ones(n, np.int32),
