@@ -127,15 +127,13 @@ def replay(paths: List[Path] = typer.Argument(..., help="ROS1 .bag files or ROS2
         for path in paths:
             if not path.exists():
                 raise ScanfleetError(f"recording {path} does not exist")
-        overrides = {"capture.source": "replay", "replay.paths": ",".join(str(p.resolve()) for p in paths),
-                     "replay.robots_from_namespaces": robots_from_namespaces, "replay.frames_per_iteration": frames_per_iteration,
-                     "replay.iteration_seconds": iteration_seconds, "replay.estimate_start_transforms": estimate_starts,
-                     "scene": scene or ""}
-        cfg = build_run_config(None, None, preset, seed, set_, config)
         from scanfleet.config import apply_overrides
+        from scanfleet.flows.replay import replay_config, replay_run_id
 
-        cfg = apply_overrides(cfg, overrides)
-        run_id = run_id or f"replay-{paths[0].stem}-{__import__('scanfleet.pipeline', fromlist=['x']).default_run_id(cfg).split('-')[-1]}"
+        base = build_run_config(None, None, preset, seed, set_, config)
+        cfg = replay_config([str(p) for p in paths], base.to_dict(), robots_from_namespaces, frames_per_iteration, scene or "")
+        cfg = apply_overrides(cfg, {"replay.iteration_seconds": iteration_seconds, "replay.estimate_start_transforms": estimate_starts})
+        run_id = run_id or replay_run_id([str(p) for p in paths], cfg)
         result = _run(cfg, out, run_id, False, no_prefect)
     except ScanfleetError as exc:
         _fail(exc)
@@ -192,6 +190,26 @@ def record(dest: Path = typer.Argument(..., help="bag to write: a .bag file (ROS
         robots_seen = sorted({f.robot for f in frames})
         typer.echo(f"wrote {len(frames)} frames of robots {robots_seen} to {path}"
                    + (" (replay with --robots-from-namespaces)" if len(robots_seen) > 1 else ""))
+    except ScanfleetError as exc:
+        _fail(exc)
+
+
+@app.command()
+def serve(cron: Optional[List[str]] = typer.Option(None, "--cron", help="cron schedule of the reconstruct flow, e.g. '0 2 * * *' (repeatable)"),
+          interval: Optional[List[float]] = typer.Option(None, "--interval", help="interval schedule in seconds (repeatable)"),
+          bags: Optional[Path] = typer.Option(None, "--bags", help="also watch this folder and replay each new bag"),
+          bag_interval: float = typer.Option(60.0, "--bag-interval", help="seconds between looks at the bag folder"),
+          name: Optional[str] = typer.Option(None, "--name", help="deployment name (default <scene>-<preset>-r<robots>)"),
+          scene: Optional[str] = SceneOpt, robots: Optional[int] = RobotsOpt, preset: str = PresetOpt, out: Path = OutOpt,
+          seed: Optional[int] = SeedOpt, set_: Optional[List[str]] = SetOpt, config: Optional[Path] = ConfigOpt) -> None:
+    """Register the reconstruct (and bag-watching replay) flows as Prefect deployments and serve them."""
+    _setup_logging(False)
+    try:
+        from scanfleet.flows.serve import DEFAULT_REPLAY, serve_flows
+
+        cfg = build_run_config(scene, robots, preset, seed, set_, config)
+        serve_flows(cron or None, interval or None, cfg.to_dict(), out, name=name, bag_folder=bags,
+                    bag_interval_s=bag_interval, replay=DEFAULT_REPLAY)
     except ScanfleetError as exc:
         _fail(exc)
 

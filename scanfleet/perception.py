@@ -37,7 +37,7 @@ class SemanticState:
 def segmentation_available(ctx) -> bool:
     """The simulated detector needs the scene's instance ids; a real recording needs the clip backend's weights."""
     cfg = ctx.config.segment
-    return cfg.proposer == "clip" or ctx.scene is not None
+    return cfg.proposer == "clip" or (ctx.scene is not None and ctx.config.capture.source != "replay")
 
 
 def voxel_centres(points: np.ndarray, voxel: float) -> np.ndarray:
