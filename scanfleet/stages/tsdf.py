@@ -12,7 +12,7 @@ import pyarrow as pa
 from scanfleet.config import TsdfConfig
 from scanfleet.frames import DEPTH_SCALE, Frame
 from scanfleet.geometry import world_to_camera
-from scanfleet.limits import check_tsdf_capacity
+from scanfleet.limits import check_tsdf_capacity, check_tsdf_preallocation
 from scanfleet.schema import empty_table, make_table, table_metadata
 
 log = logging.getLogger(__name__)
@@ -28,6 +28,7 @@ class TsdfMap:
         ResourceLimitError (scanfleet.limits; checked before the map changes)."""
         self.cfg = cfg
         self.max_map_bytes = max_map_bytes
+        check_tsdf_preallocation(cfg, max_map_bytes)  # before Open3D allocates (and zeroes) block_count blocks
         self.grid = o3d.t.geometry.VoxelBlockGrid(
             attr_names=("tsdf", "weight", "color"),
             attr_dtypes=(o3c.float32, o3c.uint16, o3c.uint16),
@@ -37,7 +38,6 @@ class TsdfMap:
             block_count=cfg.block_count,
             device=_CPU,
         )
-        check_tsdf_capacity(self, max_map_bytes)  # the preallocated block_count alone may be over the cap
         self.frames_integrated = 0
         self.touched_blocks: list[np.ndarray] = []  # block keys integrated since the last snapshot
 
