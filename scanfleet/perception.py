@@ -63,29 +63,37 @@ def _ensure_semantics(ctx, sem: SemanticState) -> None:
 
 
 def segment_stage(ctx, iteration: int, ingested: StageOutputs, fused: StageOutputs, maps, sem: SemanticState,
-                  previous_key: str) -> StageOutputs:
-    """Project each frame's 2D proposals onto S, match or start 3D instances, fuse, merge; objectness and O_rec."""
+                  previous_key: str, gaussians: StageOutputs | None = None) -> StageOutputs:
+    """Project each frame's 2D proposals onto S, match or start 3D instances, fuse, merge; objectness and O_rec.
+
+    S is the 3DGS map's occupied voxels H_occ when the Gaussian stages run (`gaussians`), else the TSDF surface.
+    """
     from scanfleet.frames import table_to_frames
     from scanfleet.pipeline import _timed, ensure_maps
 
     cfg = ctx.config.segment
-    inputs = {"frames": ingested.hashes["frames"], "tsdf": fused.key, "previous": previous_key}
+    inputs = {"frames": ingested.hashes["frames"], "previous": previous_key,
+              "surface": gaussians.hashes["occupied_voxels"] if gaussians is not None else fused.key}
 
     def compute():
         _ensure_semantics(ctx, sem)
-        ensure_maps(ctx, maps, iteration, fused.key)
         if sem.key != previous_key:
             if previous_key and iteration > 0:
                 prev = ctx.store.outputs(iteration - 1, "segment")
                 sem.state = SegmentState.from_tables(prev.table("segment_state_instances"), prev.table("segment_instance_voxels"))
             else:
                 sem.state = None
-        surface = tsdf_surface_points(maps, cfg.voxel_size)
+        if gaussians is not None:
+            voxels = gaussians.table("occupied_voxels")
+            surface, source = np.stack([voxels[c].to_numpy() for c in ("x", "y", "z")], axis=1).astype(np.float32), "h_occ"
+        else:
+            ensure_maps(ctx, maps, iteration, fused.key)
+            surface, source = tsdf_surface_points(maps, cfg.voxel_size), "tsdf"
         frames = ingested.value if ingested.value is not None else table_to_frames(ingested.table("frames"))
         proposals = propose_frames(sem.proposer, frames)
         sem.state, tables = segment(sem.state, surface, frames, proposals, sem.vocab, cfg, iteration)
         tables["surface_points"] = make_table("surface_points", {"x": surface[:, 0], "y": surface[:, 1], "z": surface[:, 2]},
-                                              {"source": "tsdf", "voxel_size": repr(cfg.voxel_size)})
+                                              {"source": source, "voxel_size": repr(cfg.voxel_size)})
         return tables, None
 
     out = _timed(ctx, iteration, "segment", lambda: run_stage(
@@ -127,3 +135,236 @@ def segmentation_metrics(ctx, last_iteration: int) -> list:
         Metric("instances", instances.num_rows, "count", "3D instances at the end"),
         Metric("reconstruction_instances", rec.num_rows, "count", "instances with C_min <= objectness <= C_max (O_rec)"),
     ]
+
+
+# -- 3DGS: update_gaussians, prune ------------------------------------------------------------------
+
+
+@dataclass
+class GaussianState:
+    """The global 3DGS map, its H_occ cache, the keyframe pool and the key of the stage run they reflect."""
+
+    gmap: Any = None
+    cache: Any = None
+    keyframes: list = None  # every frame so far (the pool older keyframes are sampled from)
+    key: str = ""
+    frames_seen: int = 0
+    frames_at_last_prune: int = 0
+
+    def __post_init__(self) -> None:
+        self.keyframes = [] if self.keyframes is None else self.keyframes
+
+
+def gaussians_table(gmap) -> pa.Table:
+    """A GaussianMap -> the `gaussians` table (raw parameters)."""
+    a = gmap.to_numpy()
+    cols = {"x": a["means"][:, 0], "y": a["means"][:, 1], "z": a["means"][:, 2]}
+    cols.update({f"log_scale_{i}": a["log_scales"][:, i] for i in range(3)})
+    cols.update({f"rot_{c}": a["quats"][:, i] for i, c in enumerate("wxyz")})
+    cols["opacity_logit"] = a["opacity_logits"].reshape(-1)
+    cols.update({f"f_dc_{i}": a["sh_dc"][:, i] for i in range(3)})
+    cols["f_rest"] = pa.FixedSizeListArray.from_arrays(pa.array(a["sh_rest"].reshape(-1), pa.float32()), a["sh_rest"].shape[1]).cast(
+        pa.list_(pa.float32())) if a["sh_rest"].shape[1] else [[] for _ in range(len(a["means"]))]
+    return make_table("gaussians", cols, {"sh_degree": str(gmap.sh_degree)})
+
+
+def gaussians_from_table(table: pa.Table):
+    """The `gaussians` table -> a GaussianMap."""
+    from scanfleet.schema import table_metadata
+    from scanfleet.stages.gaussians import GaussianMap
+
+    sh_degree = int(table_metadata(table).get("sh_degree", 0))
+    col = lambda *names: np.stack([table[n].to_numpy() for n in names], axis=1).astype(np.float32)  # noqa: E731
+    n = table.num_rows
+    rest = np.asarray(table["f_rest"].combine_chunks().flatten().to_numpy(), np.float32).reshape(n, -1) if n else np.zeros((0, 0), np.float32)
+    return GaussianMap.from_numpy({"means": col("x", "y", "z"), "log_scales": col("log_scale_0", "log_scale_1", "log_scale_2"),
+                                   "quats": col("rot_w", "rot_x", "rot_y", "rot_z"),
+                                   "opacity_logits": table["opacity_logit"].to_numpy().astype(np.float32),
+                                   "sh_dc": col("f_dc_0", "f_dc_1", "f_dc_2"), "sh_rest": rest}, sh_degree)
+
+
+def occupied_voxels_table(cache) -> pa.Table:
+    """H_occ -> the `occupied_voxels` table (means for readers, sums for an exact resume)."""
+    ijk = cache.voxel_coordinates()
+    s, u = cache.surface_points(), cache.uncertainty()
+    return make_table("occupied_voxels", {
+        "ix": ijk[:, 0].astype(np.int32), "iy": ijk[:, 1].astype(np.int32), "iz": ijk[:, 2].astype(np.int32),
+        "x": s[:, 0], "y": s[:, 1], "z": s[:, 2], "uncertainty": u, "count": cache.count,
+        "sum_x": cache.point_sum[:, 0], "sum_y": cache.point_sum[:, 1], "sum_z": cache.point_sum[:, 2], "loss_sum": cache.loss_sum},
+        {"voxel_size": repr(cache.voxel_size)})
+
+
+def occupied_voxels_from_table(table: pa.Table, voxel_size: float):
+    """The `occupied_voxels` table -> H_occ, exactly."""
+    from scanfleet.stages.gaussians.uncertainty import OccupiedVoxelCache, pack_voxel_keys
+
+    cache = OccupiedVoxelCache(voxel_size)
+    ijk = np.stack([table[c].to_numpy() for c in ("ix", "iy", "iz")], axis=1).astype(np.int64)
+    keys = pack_voxel_keys(ijk)
+    order = np.argsort(keys, kind="stable")
+    cache.keys = keys[order]
+    cache.point_sum = np.stack([table[c].to_numpy() for c in ("sum_x", "sum_y", "sum_z")], axis=1)[order]
+    cache.loss_sum = table["loss_sum"].to_numpy()[order]
+    cache.count = table["count"].to_numpy().astype(np.int64)[order]
+    return cache
+
+
+def _training_log_table(rows: list[dict]) -> pa.Table:
+    from scanfleet.stages.gaussians.update import LOG_COLUMNS
+
+    return make_table("training_log", {c: [r[c] for r in rows] for c in LOG_COLUMNS})
+
+
+def _restore_gaussians(ctx, gs: GaussianState, iteration: int, key: str, include_last_prune: bool = True) -> None:
+    """Make gs the state after the Gaussian stages of `iteration` (key), from the store (without that
+    iteration's prune when include_last_prune is False: the prune stage itself restores this way)."""
+    from scanfleet.frames import table_to_frames
+
+    gs.keyframes = []
+    gs.frames_seen = 0
+    gs.frames_at_last_prune = 0
+    gs.gmap, gs.cache = None, None
+    for it in range(iteration + 1):
+        ingested = ctx.store.outputs(it, "ingest")
+        gs.keyframes += table_to_frames(ingested.table("frames"))
+        prune = ctx.store.outputs(it, "prune") if (include_last_prune or it < iteration) else None
+        if prune is not None:
+            gs.frames_at_last_prune = int(prune.table("prune_log")["frames_seen"][0].as_py())
+    gs.frames_seen = len(gs.keyframes)
+    if iteration >= 0:
+        updated = ctx.store.outputs(iteration, "update_gaussians")
+        pruned = ctx.store.outputs(iteration, "prune") if include_last_prune else None
+        gs.gmap = gaussians_from_table((pruned or updated).table("gaussians"))
+        gs.cache = occupied_voxels_from_table(updated.table("occupied_voxels"), ctx.config.uncertainty.voxel_size)
+    gs.key = key
+
+
+def update_gaussians_stage(ctx, iteration: int, ingested: StageOutputs, gs: GaussianState, previous_key: str) -> StageOutputs:
+    """Seed and optimise the global 3DGS map on the new frames (and older keyframes); cache the loss in H_occ."""
+    import torch
+
+    from scanfleet.frames import table_to_frames
+    from scanfleet.pipeline import _timed
+    from scanfleet.stages.gaussians import update as update_module
+    from scanfleet.stages.gaussians import uncertainty as uncertainty_module
+    from scanfleet.stages.gaussians.update import update_gaussians
+    from scanfleet.stages.gaussians.uncertainty import update_surface_uncertainty
+
+    import json
+
+    cfg = ctx.config
+    inputs = {"frames": ingested.hashes["frames"], "previous": previous_key}
+    config_json = json.dumps({"gaussians": cfg.section_json("gaussians"), "uncertainty": cfg.section_json("uncertainty")}, sort_keys=True)
+
+    def compute():
+        torch.set_num_threads(cfg.gaussians.threads)
+        if gs.key != previous_key:
+            _restore_gaussians(ctx, gs, iteration - 1, previous_key)
+        frames = ingested.value if ingested.value is not None else table_to_frames(ingested.table("frames"))
+        gs.gmap, rows = update_gaussians(gs.gmap, frames, gs.keyframes, cfg.gaussians)
+        gs.cache, _, _ = update_surface_uncertainty(gs.gmap, frames, gs.cache, cfg.uncertainty)
+        gs.keyframes += list(frames)
+        gs.frames_seen += len(frames)
+        return {"gaussians": gaussians_table(gs.gmap), "occupied_voxels": occupied_voxels_table(gs.cache),
+                "training_log": _training_log_table(rows)}, None
+
+    out = _timed(ctx, iteration, "update_gaussians", lambda: run_stage(
+        ctx.store, iteration, "update_gaussians", config_json, code_version(update_module, uncertainty_module, gaussians_table),
+        inputs, compute))
+    if not out.cache_hit:
+        gs.key = out.key
+    return out
+
+
+def prune_due(gs_frames_seen: int, frames_at_last_prune: int, every: int) -> bool:
+    """The paper prunes every 30 frames: due once that many frames arrived since the last pass."""
+    return gs_frames_seen - frames_at_last_prune >= every
+
+
+def prune_stage(ctx, iteration: int, updated: StageOutputs, fused: StageOutputs, maps, gs: GaussianState,
+                frames_seen: int) -> StageOutputs:
+    """ASH-guided pruning: TSDF surface points into a KD-tree, Gaussians farther than 0.05 m from it removed."""
+    from scanfleet.pipeline import _timed, ensure_maps
+    from scanfleet.stages.gaussians import prune as prune_module
+    from scanfleet.stages.gaussians.prune import prune_far_from_surface
+
+    cfg = ctx.config
+    inputs = {"gaussians": updated.hashes["gaussians"], "tsdf": fused.key, "frames_seen": str(frames_seen)}
+
+    def compute():
+        ensure_maps(ctx, maps, iteration, fused.key)
+        if gs.key != updated.key:
+            _restore_gaussians(ctx, gs, iteration, updated.key, include_last_prune=False)
+        surface = maps.tsdf.surface_points()
+        before = len(gs.gmap)
+        gs.gmap, n_pruned = prune_far_from_surface(gs.gmap, surface, cfg.prune)
+        table = make_table("prune_log", {"frames_seen": [frames_seen], "surface_points": [len(surface)], "n_before": [before],
+                                         "n_pruned": [n_pruned], "n_after": [len(gs.gmap)]})
+        return {"gaussians": gaussians_table(gs.gmap), "prune_log": table}, None
+
+    out = _timed(ctx, iteration, "prune", lambda: run_stage(
+        ctx.store, iteration, "prune", cfg.section_json("prune"), code_version(prune_module, gaussians_table), inputs, compute))
+    if not out.cache_hit:
+        gs.key = out.key
+    gs.frames_at_last_prune = frames_seen
+    return out
+
+
+def test_viewpoints(scene, n_views: int, seed: int, camera_height: float, footprint: float) -> np.ndarray:
+    """(n, 5) held-out views: seeded random poses on the scene's free floor (at least 0.4 m from obstacles), camera height,
+    random yaw, pitch in -20..+10 degrees. A fixed set per scene and seed, never taken by the robots."""
+    walk, origin = scene.traversable_map(0.05, footprint + 0.2)
+    cells = np.argwhere(walk)
+    rng = np.random.default_rng([seed, 7919])
+    pick = cells[rng.choice(len(cells), size=min(n_views, len(cells)), replace=False)]
+    xy = origin + (pick + 0.5) * 0.05
+    yaw = rng.uniform(-np.pi, np.pi, len(xy))
+    pitch = np.radians(rng.uniform(-20, 10, len(xy)))
+    return np.column_stack([xy, np.full(len(xy), scene.floor_z + camera_height), yaw, pitch])
+
+
+def novel_view_metrics(ctx, gmap) -> tuple[list, list]:
+    """PSNR and SSIM of the 3DGS map on the held-out test views; returns (metrics, [(rendered, truth) images])."""
+    import torch
+
+    from scanfleet.geometry import viewpoint_to_pose, world_to_camera
+    from scanfleet.metrics import Metric
+    from scanfleet.stages.gaussians.quality import psnr, ssim
+
+    cfg = ctx.config
+    views = test_viewpoints(ctx.scene, cfg.metrics.n_test_views, cfg.seed, cfg.robot.camera_height, cfg.robot.footprint_radius)
+    renderer = ctx.capture.source.renderer
+    intr = cfg.sensor.intrinsics()
+    psnrs, ssims, pairs = [], [], []
+    torch.set_num_threads(cfg.gaussians.threads)
+    for vp in views:
+        pose = viewpoint_to_pose(*vp)
+        truth = renderer.render(pose, intr, max_range=cfg.sensor.max_range, min_range=cfg.sensor.min_range).rgb.astype(np.float32) / 255
+        with torch.no_grad():
+            rgb, _, _, _ = gmap.render(torch.as_tensor(world_to_camera(pose), dtype=torch.float32),
+                                       torch.as_tensor(intr.matrix, dtype=torch.float32), intr.width, intr.height,
+                                       backend=cfg.gaussians.backend, near=cfg.gaussians.near, far=cfg.gaussians.far)
+        image = rgb.clamp(0, 1).cpu().numpy()
+        psnrs.append(psnr(image, truth))
+        ssims.append(ssim(image, truth))
+        pairs.append((image, truth))
+    metrics = [
+        Metric("psnr_db", float(np.mean(psnrs)) if psnrs else float("nan"), "dB",
+               f"mean PSNR of the 3DGS map on {len(psnrs)} held-out views (seeded random free-space poses)"),
+        Metric("ssim", float(np.mean(ssims)) if ssims else float("nan"), "ratio", "mean SSIM on the same views"),
+        Metric("gaussians", len(gmap), "count", "Gaussians in the final map"),
+    ]
+    return metrics, pairs
+
+
+def save_view_pairs(pairs: list, folder, limit: int = 4) -> None:
+    """Write rendered | ground-truth PNGs of the first few test views."""
+    from pathlib import Path
+
+    from PIL import Image
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    for i, (image, truth) in enumerate(pairs[:limit]):
+        both = np.concatenate([image, truth], axis=1)
+        Image.fromarray((np.clip(both, 0, 1) * 255).round().astype(np.uint8)).save(folder / f"test_view_{i:02d}.png")

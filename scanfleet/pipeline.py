@@ -31,7 +31,8 @@ from scanfleet.stages import tsdf as tsdf_module
 from scanfleet.stages.ingest import ingest
 from scanfleet.stages.occupancy import OccupancyGrid, update_occupancy
 from scanfleet.stages.tsdf import TsdfMap, mesh_to_tables, update_tsdf
-from scanfleet.perception import SemanticState, segment_stage, segmentation_available
+from scanfleet.perception import (GaussianState, SemanticState, prune_due, prune_stage, segment_stage, segmentation_available,
+                                  update_gaussians_stage)
 from scanfleet.planning import (PlannerState, budget_views, cluster_stage, generate_tasks_stage, plan_paths_stage,
                                 planning_time_rows, robot_states, robots_table)
 from scanfleet.store import RunStore, StageOutputs, code_version, run_stage, sha256_bytes, table_to_parquet_bytes
@@ -312,6 +313,9 @@ def run_reconstruction(config: RunConfig, out_dir: str | Path = "runs", run_id: 
     if not segmenting:
         log.info("no segmentation: the simulated detector needs a scene and segment.proposer='clip' needs weights")
     previous_segment_key = ""
+    gaussians_on = config.gaussians.enabled
+    gaussian_state = GaussianState()
+    previous_gaussian_key, frames_at_last_prune = "", 0
     plan = config.capture.source in ("planner", "replay")
     autonomous = config.capture.source == "planner"
     robots = _initial_robots(ctx) if plan else None
@@ -324,12 +328,22 @@ def run_reconstruction(config: RunConfig, out_dir: str | Path = "runs", run_id: 
         while (viewpoints := capture.views(iteration)) is not None and viewpoints.num_rows:
             iter_start = len(ctx.timings)
             ingested = executor.submit("ingest", ingest_stage, ctx, iteration, viewpoints, frame_index).result()
-            fused = executor.submit("update_tsdf", update_tsdf_stage, ctx, iteration, ingested, maps, previous_key).result()
+            fusing = executor.submit("update_tsdf", update_tsdf_stage, ctx, iteration, ingested, maps, previous_key)
+            training = (executor.submit("update_gaussians", update_gaussians_stage, ctx, iteration, ingested, gaussian_state,
+                                        previous_gaussian_key) if gaussians_on else None)  # runs beside update_tsdf
+            fused = fusing.result()
             previous_key = fused.key
             frame_index += viewpoints.num_rows
+            updated = training.result() if training is not None else None
+            if updated is not None:
+                previous_gaussian_key = updated.key
+                if prune_due(frame_index, frames_at_last_prune, config.prune.every_frames):
+                    pruned = executor.submit("prune", prune_stage, ctx, iteration, updated, fused, maps, gaussian_state,
+                                             frame_index).result()
+                    previous_gaussian_key, frames_at_last_prune = pruned.key, frame_index
             if segmenting:
                 segmented = executor.submit("segment", segment_stage, ctx, iteration, ingested, fused, maps, semantics,
-                                            previous_segment_key).result()
+                                            previous_segment_key, updated).result()
                 previous_segment_key = segmented.key
             if plan:
                 if not autonomous:  # a replay plans from where the robots really are
@@ -445,6 +459,7 @@ def finalize_run(ctx: RunContext, maps: MapState, views: int, iterations: int) -
         from scanfleet.perception import segmentation_metrics
 
         metrics += segmentation_metrics(ctx, iterations - 1)
+        metrics += _gaussian_products(ctx, iterations - 1)
     if ctx.scene is not None and cfg.capture.source in ("planner", "sweep", "trajectory"):
         metrics += _coverage_over_time(ctx, iterations)
     table = metrics_table(metrics)
@@ -453,6 +468,23 @@ def finalize_run(ctx: RunContext, maps: MapState, views: int, iterations: int) -
     save_run_topdown(ctx.store, iterations, maps.occupancy, ctx.store.final_dir / "topdown.png",
                      floor_z=ctx.floor_z, camera_height=cfg.robot.camera_height, title=f"{ctx.store.run_id}")
     return metrics_dict(table)
+
+
+def _gaussian_products(ctx: RunContext, last_iteration: int) -> list:
+    """The final 3DGS map as a standard PLY, its novel-view PSNR/SSIM and a few rendered test views."""
+    from scanfleet.perception import gaussians_from_table, novel_view_metrics, save_view_pairs
+    from scanfleet.stages.gaussians.ply import write_gaussian_ply
+
+    last = ctx.store.outputs(last_iteration, "prune") or ctx.store.outputs(last_iteration, "update_gaussians")
+    if last is None:
+        return []
+    gmap = gaussians_from_table(last.table("gaussians"))
+    write_gaussian_ply(ctx.store.final_dir / "gaussians.ply", gmap)
+    if ctx.scene is None or not hasattr(ctx.capture, "source") or not hasattr(ctx.capture.source, "renderer"):
+        return []
+    metrics, pairs = novel_view_metrics(ctx, gmap)
+    save_view_pairs(pairs, ctx.store.final_dir / "test_views")
+    return metrics
 
 
 def _planning_metrics(ctx: RunContext, iterations: int) -> list:

@@ -330,6 +330,73 @@ SURFACE_POINTS = _schema(
     "surface points S the segmentation fuses onto (0.05 m voxel centres)",
 )
 
+GAUSSIANS = _schema(
+    [
+        _f("x", pa.float32(), "m", "world", "mean"),
+        _f("y", pa.float32(), "m", "world"),
+        _f("z", pa.float32(), "m", "world"),
+        _f("log_scale_0", pa.float32(), "log m"),
+        _f("log_scale_1", pa.float32(), "log m"),
+        _f("log_scale_2", pa.float32(), "log m"),
+        _f("rot_w", pa.float32(), doc="rotation quaternion (unnormalised), w first"),
+        _f("rot_x", pa.float32()),
+        _f("rot_y", pa.float32()),
+        _f("rot_z", pa.float32()),
+        _f("opacity_logit", pa.float32()),
+        _f("f_dc_0", pa.float32(), doc="degree-0 SH coefficient of red"),
+        _f("f_dc_1", pa.float32()),
+        _f("f_dc_2", pa.float32()),
+        _f("f_rest", pa.list_(pa.float32()), doc="higher SH bands, channel-major (3 x (K-1)); empty for degree 0"),
+    ],
+    "the global 3DGS map's raw parameters (SH degree in the metadata)",
+)
+
+OCCUPIED_VOXELS = _schema(
+    [
+        _f("ix", pa.int32(), "voxel", "world", "voxel index (position = index * voxel_size)"),
+        _f("iy", pa.int32(), "voxel", "world"),
+        _f("iz", pa.int32(), "voxel", "world"),
+        _f("x", pa.float64(), "m", "world", "mean observed surface point: S"),
+        _f("y", pa.float64(), "m", "world"),
+        _f("z", pa.float64(), "m", "world"),
+        _f("uncertainty", pa.float64(), doc="mean projection loss L_proj = L_color + 0.5 L_depth: U_gs"),
+        _f("count", pa.int64(), doc="observations averaged"),
+        _f("sum_x", pa.float64(), "m", "world", "sums behind the means, for an exact resume"),
+        _f("sum_y", pa.float64(), "m", "world"),
+        _f("sum_z", pa.float64(), "m", "world"),
+        _f("loss_sum", pa.float64()),
+    ],
+    "H_occ: hashed occupied voxels with the cached 3DGS loss (surface points S and uncertainty U_gs)",
+)
+
+TRAINING_LOG = _schema(
+    [
+        _f("kind", pa.string(), doc="seed, step, prune or summary"),
+        _f("step", pa.int32()),
+        _f("frame_id", pa.int32()),
+        _f("loss", pa.float64()),
+        _f("color_l1", pa.float64()),
+        _f("depth_l1", pa.float64(), "m"),
+        _f("psnr", pa.float64(), "dB"),
+        _f("n_gaussians", pa.int64()),
+        _f("n_added", pa.int64()),
+        _f("n_pruned", pa.int64()),
+        _f("seconds", pa.float64(), "s"),
+    ],
+    "update_gaussians training log: one row per seeding, Adam step and opacity pruning",
+)
+
+PRUNE_LOG = _schema(
+    [
+        _f("frames_seen", pa.int64(), doc="frames in the map when the pass ran"),
+        _f("surface_points", pa.int64(), doc="TSDF surface points in the KD-tree"),
+        _f("n_before", pa.int64()),
+        _f("n_pruned", pa.int64(), doc="Gaussians farther than prune.max_distance from the TSDF surface"),
+        _f("n_after", pa.int64()),
+    ],
+    "one ASH-guided pruning pass",
+)
+
 ARTIFACTS: dict[str, pa.Schema] = {
     "frames": FRAMES,
     "viewpoints": VIEWPOINTS,
@@ -354,6 +421,10 @@ ARTIFACTS: dict[str, pa.Schema] = {
     "segment_instance_voxels": SEGMENT_INSTANCE_VOXELS,
     "segment_state_instances": SEGMENT_STATE_INSTANCES,
     "surface_points": SURFACE_POINTS,
+    "gaussians": GAUSSIANS,
+    "occupied_voxels": OCCUPIED_VOXELS,
+    "training_log": TRAINING_LOG,
+    "prune_log": PRUNE_LOG,
 }
 
 

@@ -4,7 +4,7 @@ Note: ``scanfleet.stages.gaussians.rasterize`` as an attribute is the function; 
 ``importlib.import_module("scanfleet.stages.gaussians.rasterize")`` if you need its internals.
 """
 
-from scanfleet.stages.gaussians.config import GaussianUpdateConfig, PruneConfig, UncertaintyConfig
+from scanfleet.config import GaussianUpdateConfig, PruneConfig, UncertaintyConfig
 from scanfleet.stages.gaussians.frames import TrainingFrame, prepare_frame
 from scanfleet.stages.gaussians.model import GaussianMap, GaussianSeeds, seeds_from_depth
 from scanfleet.stages.gaussians.ply import gaussian_ply_properties, read_gaussian_ply, write_gaussian_ply

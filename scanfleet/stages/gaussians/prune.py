@@ -7,7 +7,7 @@ import logging
 import numpy as np
 from scipy.spatial import cKDTree
 
-from scanfleet.stages.gaussians.config import PruneConfig
+from scanfleet.config import PruneConfig
 from scanfleet.stages.gaussians.model import GaussianMap
 
 log = logging.getLogger(__name__)

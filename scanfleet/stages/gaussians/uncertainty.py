@@ -7,7 +7,7 @@ import logging
 import numpy as np
 import torch
 
-from scanfleet.stages.gaussians.config import UncertaintyConfig
+from scanfleet.config import UncertaintyConfig
 from scanfleet.stages.gaussians.frames import prepare_frame
 from scanfleet.stages.gaussians.model import GaussianMap
 

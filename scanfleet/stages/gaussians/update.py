@@ -9,7 +9,7 @@ import time
 import numpy as np
 import torch
 
-from scanfleet.stages.gaussians.config import GaussianUpdateConfig
+from scanfleet.config import GaussianUpdateConfig
 from scanfleet.stages.gaussians.frames import PreparedFrame, prepare_frame
 from scanfleet.stages.gaussians.model import GaussianMap, cap_seeds, seeds_from_depth
 from scanfleet.stages.gaussians.quality import ssim_map
