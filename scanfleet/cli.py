@@ -237,6 +237,14 @@ def export(run_id: str = typer.Argument(..., help="run id (folder name under --o
         dest.mkdir(parents=True, exist_ok=True)
         o3d.io.write_triangle_mesh(str(dest / "tsdf_mesh.ply"), mesh)
         typer.echo(f"wrote {dest / 'tsdf_mesh.ply'} ({len(mesh.vertices)} vertices, {len(mesh.triangles)} triangles)")
+        if (final / "gaussians.ply").is_file():
+            import shutil
+
+            shutil.copyfile(final / "gaussians.ply", dest / "gaussians.ply")
+            typer.echo(f"wrote {dest / 'gaussians.ply'} (standard 3DGS layout: SuperSplat and other viewers open it)")
+            if (final / "test_views").is_dir():
+                shutil.copytree(final / "test_views", dest / "test_views", dirs_exist_ok=True)
+                typer.echo(f"wrote rendered | ground-truth test views to {dest / 'test_views'}")
         if colmap or nerfstudio:
             import numpy as np
 
