@@ -639,8 +639,9 @@ class UncertaintyConfig:
     """Use every stride-th pixel of each frame (per axis) to build the cache."""
     max_depth: float = 12.0
     """Measured depth beyond this (metres) is ignored."""
-    image_downscale: int = 1
-    """Render frames downscaled by this integer factor before computing the loss."""
+    image_downscale: int = 2
+    """Render frames downscaled by this integer factor before computing the loss (2: a quarter of the pixels;
+    the loss is cached in 5 cm voxels, coarser than a pixel at these ranges)."""
     backend: str = "auto"
     """Rasterizer backend."""
 

@@ -176,7 +176,7 @@ def gaussians_from_table(table: pa.Table):
     sh_degree = int(table_metadata(table).get("sh_degree", 0))
     col = lambda *names: np.stack([table[n].to_numpy() for n in names], axis=1).astype(np.float32)  # noqa: E731
     n = table.num_rows
-    rest = np.asarray(table["f_rest"].combine_chunks().flatten().to_numpy(), np.float32).reshape(n, -1) if n else np.zeros((0, 0), np.float32)
+    rest = np.array(table["f_rest"].combine_chunks().flatten().to_numpy(), np.float32).reshape(n, -1) if n else np.zeros((0, 0), np.float32)
     return GaussianMap.from_numpy({"means": col("x", "y", "z"), "log_scales": col("log_scale_0", "log_scale_1", "log_scale_2"),
                                    "quats": col("rot_w", "rot_x", "rot_y", "rot_z"),
                                    "opacity_logits": table["opacity_logit"].to_numpy().astype(np.float32),
