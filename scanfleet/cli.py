@@ -194,6 +194,33 @@ def record(dest: Path = typer.Argument(..., help="bag to write: a .bag file (ROS
         _fail(exc)
 
 
+@app.command(name="rerun")
+def rerun_command(run_id: str = typer.Argument(..., help="the parent run"),
+                  from_iter: int = typer.Option(..., "--from-iter", help="iteration to re-run"),
+                  stage: str = typer.Option(..., "--stage", help="first stage to re-run: generate_tasks | cluster | plan_paths"),
+                  set_: Optional[List[str]] = SetOpt, out: Path = OutOpt,
+                  new_id: Optional[str] = typer.Option(None, "--run-id", help="id of the new run")) -> None:
+    """Re-run one iteration's stages from STAGE on with changed settings, from the stored inputs, as a new run."""
+    _setup_logging(False)
+    try:
+        from scanfleet.config import parse_set_options
+        from scanfleet.rerun import rerun
+
+        result = rerun(out, run_id, from_iter, stage, parse_set_options(set_ or []), new_id)
+    except ScanfleetError as exc:
+        _fail(exc)
+    typer.echo(f"new run {result['run_id']} (parent {result['parent']}, iteration {result['iteration']})")
+    for row in result["stages"]:
+        if not row["stage"].startswith("T_"):
+            typer.echo(f"  {row['stage']:16s} {'from the cache' if row['cache_hit'] else 'recomputed'}")
+    for stage_name, entry in result["diff"].items():
+        typer.echo(f"  {stage_name}: changed {entry['changed'] or 'nothing'}")
+        for move in entry.get("tasks_changed_robot", []):
+            typer.echo(f"    task {move['task_id']}: robot {move['from']} -> {move['to']}")
+        for robot, change in entry.get("tours_changed", {}).items():
+            typer.echo(f"    robot {robot} tour: {change['from']} -> {change['to']}")
+
+
 @app.command()
 def serve(cron: Optional[List[str]] = typer.Option(None, "--cron", help="cron schedule of the reconstruct flow, e.g. '0 2 * * *' (repeatable)"),
           interval: Optional[List[float]] = typer.Option(None, "--interval", help="interval schedule in seconds (repeatable)"),
