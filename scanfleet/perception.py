@@ -239,8 +239,14 @@ def _restore_gaussians(ctx, gs: GaussianState, iteration: int, key: str, include
     gs.key = key
 
 
-def update_gaussians_stage(ctx, iteration: int, ingested: StageOutputs, gs: GaussianState, previous_key: str) -> StageOutputs:
-    """Seed and optimise the global 3DGS map on the new frames (and older keyframes); cache the loss in H_occ."""
+def update_gaussians_stage(ctx, iteration: int, ingested: StageOutputs, gs: GaussianState, previous: StageOutputs | None,
+                           previous_update: StageOutputs | None) -> StageOutputs:
+    """Seed and optimise the global 3DGS map on the new frames (and older keyframes); cache the loss in H_occ.
+
+    `previous` is the last stage that wrote the map (prune or update_gaussians), `previous_update` the last
+    update_gaussians (H_occ); the cache key uses their content, so an unchanged map after a pruning pass
+    that removed nothing new keeps the later updates.
+    """
     import torch
 
     from scanfleet.frames import table_to_frames
@@ -253,7 +259,10 @@ def update_gaussians_stage(ctx, iteration: int, ingested: StageOutputs, gs: Gaus
     import json
 
     cfg = ctx.config
-    inputs = {"frames": ingested.hashes["frames"], "previous": previous_key}
+    previous_key = previous.key if previous is not None else ""
+    inputs = {"frames": ingested.hashes["frames"],
+              "gaussians": previous.hashes["gaussians"] if previous is not None else "",
+              "occupied_voxels": previous_update.hashes["occupied_voxels"] if previous_update is not None else ""}
     config_json = json.dumps({"gaussians": cfg.section_json("gaussians"), "uncertainty": cfg.section_json("uncertainty")}, sort_keys=True)
 
     def compute():

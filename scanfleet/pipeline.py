@@ -315,7 +315,7 @@ def run_reconstruction(config: RunConfig, out_dir: str | Path = "runs", run_id: 
     previous_segment_key = ""
     gaussians_on = config.gaussians.enabled
     gaussian_state = GaussianState()
-    previous_gaussian_key, frames_at_last_prune = "", 0
+    previous_gaussians, previous_update, frames_at_last_prune = None, None, 0
     plan = config.capture.source in ("planner", "replay")
     autonomous = config.capture.source == "planner"
     robots = _initial_robots(ctx) if plan else None
@@ -330,17 +330,17 @@ def run_reconstruction(config: RunConfig, out_dir: str | Path = "runs", run_id: 
             ingested = executor.submit("ingest", ingest_stage, ctx, iteration, viewpoints, frame_index).result()
             fusing = executor.submit("update_tsdf", update_tsdf_stage, ctx, iteration, ingested, maps, previous_key)
             training = (executor.submit("update_gaussians", update_gaussians_stage, ctx, iteration, ingested, gaussian_state,
-                                        previous_gaussian_key) if gaussians_on else None)  # runs beside update_tsdf
+                                        previous_gaussians, previous_update) if gaussians_on else None)  # beside update_tsdf
             fused = fusing.result()
             previous_key = fused.key
             frame_index += viewpoints.num_rows
             updated = training.result() if training is not None else None
             if updated is not None:
-                previous_gaussian_key = updated.key
+                previous_gaussians = previous_update = updated
                 if prune_due(frame_index, frames_at_last_prune, config.prune.every_frames):
                     pruned = executor.submit("prune", prune_stage, ctx, iteration, updated, fused, maps, gaussian_state,
                                              frame_index).result()
-                    previous_gaussian_key, frames_at_last_prune = pruned.key, frame_index
+                    previous_gaussians, frames_at_last_prune = pruned, frame_index
             if segmenting:
                 segmented = executor.submit("segment", segment_stage, ctx, iteration, ingested, fused, maps, semantics,
                                             previous_segment_key, updated).result()

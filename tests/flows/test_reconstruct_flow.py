@@ -45,9 +45,9 @@ def test_prefect_flow_smoke_run_writes_every_artifact_and_reruns_from_cache(tmp_
 
 
 def test_changing_one_stage_config_recomputes_only_that_stage(tmp_path):
-    base = build_config("smoke", overrides={"capture.view_budget": 24})
+    base = build_config("smoke", overrides={"capture.view_budget": 24, "gaussians.enabled": False})
     first = run_reconstruction(base, tmp_path, progress=False)
-    changed = build_config("smoke", overrides={"capture.view_budget": 24, "tsdf.voxel_size": 0.06})
+    changed = build_config("smoke", overrides={"capture.view_budget": 24, "gaussians.enabled": False, "tsdf.voxel_size": 0.06})
     second = run_reconstruction(changed, tmp_path, progress=False)
     assert second.run_id != first.run_id
     rows = [r for r in _timings(second.run_dir) if not r["stage"].startswith("T_")]
@@ -83,3 +83,14 @@ def test_empty_mesh_is_a_clear_error(tmp_path):
 def test_missing_trajectory_option_is_a_config_error():
     with pytest.raises(ConfigError, match="capture.trajectory"):
         build_config("smoke", overrides={"capture.source": "trajectory"})
+
+
+def test_changing_the_gaussian_training_recomputes_only_the_gaussian_branch(tmp_path):
+    base = build_config("smoke", overrides={"capture.view_budget": 40})  # past 30 frames, so a pruning pass runs
+    run_reconstruction(base, tmp_path, progress=False)
+    changed = build_config("smoke", overrides={"capture.view_budget": 40, "gaussians.steps": 10})
+    second = run_reconstruction(changed, tmp_path, progress=False)
+    rows = [r for r in _timings(second.run_dir) if not r["stage"].startswith("T_")]
+    # S for the segmentation is H_occ, which the 3DGS map's losses fill; the planner reads only the occupancy grid
+    assert {r["stage"] for r in rows if r["cache_hit"]} == {"ingest", "update_tsdf", "generate_tasks", "cluster", "plan_paths"}
+    assert {r["stage"] for r in rows if not r["cache_hit"]} == {"update_gaussians", "prune", "segment"}
