@@ -1,0 +1,185 @@
+"""B-spline trajectory backend: clearance and speed on a corridor with a turn, L_exec, fallbacks, the backend contract."""
+
+import math
+
+import numpy as np
+import pytest
+
+from scanfleet.config import EsdfConfig, OccupancyConfig, PathConfig, RobotConfig
+from scanfleet.errors import ConfigError
+from scanfleet.schema import make_table
+from scanfleet.stages.bspline import (
+    basis_matrix, bspline_backend, bspline_backend_registered, bspline_context, bspline_trajectory, esdf_distance,
+    optimise_leg,
+)
+from scanfleet.stages.esdf import compute_esdf
+from scanfleet.stages.method_config import BsplineConfig
+from scanfleet.stages.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
+from scanfleet.stages.paths import TRAJECTORY_BACKENDS, Leg, SampledTrajectory, plan_paths, polyline_backend
+from scanfleet.stages.robots import RobotModel
+
+RES = 0.1
+ROBOT = RobotConfig()
+MODEL = RobotModel.from_config(ROBOT)
+
+
+def esdf_of(states, robots_xy):
+    grid = OccupancyGrid(np.zeros(3), states.shape, OccupancyConfig(resolution=RES))
+    grid.observed[...] = states != UNKNOWN
+    grid.log_odds[...] = np.where(states == OCCUPIED, 1.0, np.where(states == FREE, -1.0, 0.0))
+    return compute_esdf(grid, EsdfConfig(), ROBOT, np.asarray(robots_xy, float))
+
+
+def corridor_with_a_turn():
+    """An L-shaped corridor 1 m wide: north along x = 0.5..1.5 m from y = 0.5 to 6, then east along y = 5..6 m to x = 6."""
+    states = np.full((70, 70, 25), OCCUPIED, np.int8)
+    states[5:15, 5:60, 1:] = FREE
+    states[5:60, 50:60, 1:] = FREE
+    start = np.array([1.0, 1.0, 1.0, math.pi / 2, 0.0])
+    return states, start, esdf_of(states, start[None, :2])
+
+
+def one_task(vp, task_id=7):
+    vp = np.asarray(vp, float).reshape(1, 5)
+    tasks = make_table("tasks", {
+        "task_id": np.array([task_id]), "kind": ["exploration"], "x": vp[:, 0], "y": vp[:, 1], "z": vp[:, 2],
+        "yaw": vp[:, 3], "pitch": vp[:, 4], "gain": [1.0], "frontier_cluster": np.array([task_id]),
+        "n_cells": np.array([1], np.int32)})
+    assignment = make_table("assignment", {"task_id": np.array([task_id]), "robot": np.array([0], np.int32),
+                                           "cluster": np.array([0], np.int32)})
+    return tasks, assignment
+
+
+def obstacle_distance(states, xy):
+    """Exact distance (m) from points (S, 2) to the nearest obstacle column square of the grid."""
+    cols = np.argwhere(states[:, :, 1:].any(axis=2) & (states[:, :, 1:] == OCCUPIED).any(axis=2))
+    lo = cols * RES
+    hi = lo + RES
+    dx = np.maximum(np.maximum(lo[None, :, 0] - xy[:, None, 0], xy[:, None, 0] - hi[None, :, 0]), 0.0)
+    dy = np.maximum(np.maximum(lo[None, :, 1] - xy[:, None, 1], xy[:, None, 1] - hi[None, :, 1]), 0.0)
+    return np.hypot(dx, dy).min(axis=1)
+
+
+def test_bspline_stays_clear_by_the_footprint_and_within_the_speed_limit_round_a_corner():
+    states, start, esdf = corridor_with_a_turn()
+    tasks, assignment = one_task([5.0, 5.5, 1.0, 0.0, -0.2])
+    cfg = PathConfig(trajectory_backend="bspline", l_exec=20.0, max_views_per_robot=100)
+    with bspline_backend_registered(esdf):
+        plan = plan_paths(esdf, start[None], tasks, assignment, cfg, ROBOT)
+    assert "bspline" not in TRAJECTORY_BACKENDS  # registered for the block only
+    assert plan.tasks_reached == [7]
+    tr = plan.trajectories
+    t = tr["t_s"].to_numpy()
+    xy = np.stack([tr["x"].to_numpy(), tr["y"].to_numpy()], axis=1)
+    assert obstacle_distance(states, xy).min() >= ROBOT.footprint_radius
+    speed = np.linalg.norm(np.diff(xy, axis=0), axis=1) / np.diff(t)
+    assert speed.max() <= ROBOT.v_max + 1e-6
+    np.testing.assert_allclose(plan.robot_states[0], [5.0, 5.5, 1.0, 0.0, -0.2], atol=1e-9)
+    # yaw and pitch within their rate limits
+    yaw = tr["yaw"].to_numpy()
+    dyaw = np.abs((np.diff(yaw) + np.pi) % (2 * np.pi) - np.pi)
+    assert np.all(dyaw <= MODEL.yaw_rate * np.diff(t) + 1e-9)
+    assert np.all(np.abs(np.diff(tr["pitch"].to_numpy())) <= MODEL.pitch_rate * np.diff(t) + 1e-9)
+    # views every sample_dt (and at the task)
+    vt = plan.next_views["time_ns"].to_numpy() / 1e9
+    assert np.all(np.diff(vt) <= cfg.sample_dt + 1e-6)
+
+
+def test_optimised_leg_is_smooth_feasible_and_clear_on_its_own_samples():
+    states, start, esdf = corridor_with_a_turn()
+    path = np.array([[1.0, 1.0], [1.0, 5.5], [5.0, 5.5]])  # through the corner's centre line
+    bcfg = BsplineConfig()
+    profile, report = optimise_leg(path, esdf, MODEL, bcfg)
+    assert profile is not None and report.kind == "bspline"
+    assert report.min_clearance >= ROBOT.footprint_radius
+    assert report.max_speed <= bcfg.v_max + 1e-9 and report.max_acceleration <= bcfg.a_max + 1e-9
+    np.testing.assert_allclose(profile.xy[0], path[0])
+    np.testing.assert_allclose(profile.xy[-1], path[-1])
+    dt = np.diff(profile.times)
+    v = np.diff(profile.xy, axis=0) / dt[:, None]
+    acc = np.diff(v, axis=0) / (0.5 * (dt[1:] + dt[:-1]))[:, None]
+    assert np.linalg.norm(v, axis=1).max() <= bcfg.v_max * 1.001
+    assert np.linalg.norm(acc, axis=1).max() <= bcfg.a_max * 1.05
+    assert obstacle_distance(states, profile.xy).min() >= ROBOT.footprint_radius
+    # the corner is cut smoothly: no sharp turn between consecutive samples
+    heading = np.arctan2(v[:, 1], v[:, 0])
+    moving = np.linalg.norm(v, axis=1) > 0.05
+    assert np.abs(np.diff(heading[moving])).max() < 0.2
+
+
+def test_executed_length_stops_at_l_exec():
+    states, start, esdf = corridor_with_a_turn()
+    tasks, assignment = one_task([5.0, 5.5, 1.0, 0.0, 0.0])
+    cfg = PathConfig(trajectory_backend="bspline", l_exec=3.0)
+    with bspline_backend_registered(esdf):
+        plan = plan_paths(esdf, start[None], tasks, assignment, cfg, ROBOT)
+    assert plan.path_length_m[0] == pytest.approx(3.0, abs=1e-6)
+    assert plan.tasks_reached == []
+    xy = np.stack([plan.trajectories["x"].to_numpy(), plan.trajectories["y"].to_numpy()], axis=1)
+    assert np.linalg.norm(np.diff(xy, axis=0), axis=1).sum() == pytest.approx(3.0, abs=0.02)
+
+
+def test_a_leg_that_stays_in_collision_falls_back_to_the_polyline():
+    states = np.full((60, 30, 25), FREE, np.int8)
+    states[:, :, 0] = OCCUPIED
+    states[28:33, :, 1:] = OCCUPIED  # a wall across the room at x = 2.8..3.3
+    esdf = esdf_of(states, [[1.0, 1.5]])
+    start = np.array([1.0, 1.5, 1.0, 0.0, 0.0])
+    leg = Leg(np.array([[1.0, 1.5], [5.0, 1.5]]), np.array([5.0, 1.5, 1.0, 0.0, 0.0]), 3)  # straight through it
+    cfg = PathConfig(l_exec=10.0, max_views_per_robot=100)
+    traj, report = bspline_trajectory(start, [leg], MODEL, cfg, esdf)
+    assert report.mode == "per_leg" and report.fallbacks == 1 and "clearance" in report.splines[0].reason
+    reference = polyline_backend(start, [leg], MODEL, cfg)
+    np.testing.assert_allclose(traj.states[-1], reference.states[-1])
+    assert traj.length_m == pytest.approx(reference.length_m)
+
+
+def test_backend_contract_and_missing_esdf():
+    states, start, esdf = corridor_with_a_turn()
+    leg = Leg(np.array([[1.0, 1.0], [1.0, 4.0]]), np.array([1.0, 4.0, 1.0, math.pi / 2, 0.0]), 5)
+    cfg = PathConfig()
+    with bspline_context(esdf):
+        traj = bspline_backend(start, [leg], MODEL, cfg)
+    assert isinstance(traj, SampledTrajectory)
+    assert traj.t_s[0] == 0.0 and traj.is_view[-1] and traj.tasks_reached == [5]
+    assert traj.states.shape[1] == 5 and len(traj.t_s) == len(traj.states) == len(traj.is_view)
+    same = bspline_backend(start, [leg], MODEL, cfg, esdf=esdf)
+    np.testing.assert_allclose(same.states, traj.states)
+    # without an ESDF: the polyline backend, exactly
+    fallback = bspline_backend(start, [leg], MODEL, cfg)
+    reference = polyline_backend(start, [leg], MODEL, cfg)
+    np.testing.assert_allclose(fallback.states, reference.states)
+    # no legs / a zero-length leg (turning in place)
+    assert len(bspline_backend(start, [], MODEL, cfg, esdf=esdf).t_s) == 1
+    turn = Leg(np.array([[1.0, 1.0], [1.0, 1.0]]), np.array([1.0, 1.0, 1.0, 0.0, 0.0]), 9)
+    spun = bspline_backend(start, [turn], MODEL, cfg, esdf=esdf)
+    assert spun.tasks_reached == [9] and spun.length_m == 0.0
+    assert spun.t_s[-1] == pytest.approx((math.pi / 2) / MODEL.yaw_rate)
+
+
+def test_spline_basis_and_esdf_interpolation():
+    B = basis_matrix(8, np.linspace(0, 5, 11))
+    np.testing.assert_allclose(B.sum(axis=1), 1.0)  # partition of unity
+    P = np.arange(8, dtype=float)[:, None] * np.array([[1.0, 2.0]])
+    np.testing.assert_allclose(B @ P, np.stack([np.linspace(1, 6, 11), 2 * np.linspace(1, 6, 11)], axis=1))  # linear
+    _, _, esdf = corridor_with_a_turn()
+    xy = np.array([[1.03, 2.21], [1.27, 5.43], [3.3, 5.61]])
+    d, g = esdf_distance(esdf, xy)
+    eps = 1e-5
+    for axis in range(2):
+        shift = np.zeros(2)
+        shift[axis] = eps
+        num = (esdf_distance(esdf, xy + shift)[0] - esdf_distance(esdf, xy - shift)[0]) / (2 * eps)
+        np.testing.assert_allclose(g[:, axis], num, atol=1e-6)
+    assert d[0] == pytest.approx(0.5, abs=0.05)  # mid-corridor: 0.5 m to the wall cell centres
+
+
+def test_config_validation_and_unregistered_backend():
+    BsplineConfig().validate()
+    with pytest.raises(ConfigError):
+        BsplineConfig(a_max=0).validate()
+    states, start, esdf = corridor_with_a_turn()
+    tasks, assignment = one_task([1.0, 3.0, 1.0, 0.0, 0.0])
+    if "bspline" not in TRAJECTORY_BACKENDS:
+        with pytest.raises(ConfigError, match="trajectory_backend"):
+            plan_paths(esdf, start[None], tasks, assignment, PathConfig(trajectory_backend="bspline"), ROBOT)
