@@ -328,7 +328,8 @@ def optimise_leg(points: np.ndarray, esdf: Esdf, model: RobotModel, bcfg: Bsplin
     """Rest-to-rest B-spline along one path (m, 2) m with only its end as a waypoint (time: length / v_max + 2 v_max / a_max)."""
     v = min(bcfg.v_max, model.v_max)
     length = polyline_length(points)
-    return fit_spline(points, np.array([length]), np.array([length / v + 2.0 * v / bcfg.a_max]), esdf, model, bcfg)
+    with _single_blas_thread():
+        return fit_spline(points, np.array([length]), np.array([length / v + 2.0 * v / bcfg.a_max]), esdf, model, bcfg)
 
 
 def _polyline_profile(points: np.ndarray, v: float) -> MotionProfile:
@@ -344,6 +345,22 @@ def _still_profile(xy: np.ndarray, n_events: int) -> MotionProfile:
 # ---------------------------------------------------------------------------------------------
 # The backend
 # ---------------------------------------------------------------------------------------------
+
+_blas_controller = None
+
+
+def _single_blas_thread():
+    """Context limiting BLAS to one thread (L-BFGS-B on ~40 variables is 5-10x slower with idle-spinning BLAS threads
+    on a busy machine); a no-op without threadpoolctl."""
+    global _blas_controller
+    try:
+        from threadpoolctl import ThreadpoolController
+    except ImportError:  # pragma: no cover - optional
+        return contextlib.nullcontext()
+    if _blas_controller is None:
+        _blas_controller = ThreadpoolController()
+    return _blas_controller.limit(limits=1, user_api="blas")
+
 
 def _wrap(angle: float) -> float:
     return (angle + math.pi) % (2.0 * math.pi) - math.pi
@@ -390,7 +407,12 @@ def _allocated_times(start: np.ndarray, legs: list[Leg], lengths: np.ndarray, mo
 def bspline_trajectory(start: np.ndarray, legs: list[Leg], model: RobotModel, cfg: PathConfig, esdf: Esdf,
                        bcfg: BsplineConfig | None = None) -> tuple[SampledTrajectory, BsplineReport]:
     """The B-spline trajectory from viewpoint start (5,) through the legs, sampled like polyline_backend, and how it was made."""
-    bcfg = bcfg or BsplineConfig()
+    with _single_blas_thread():
+        return _bspline_trajectory(start, legs, model, cfg, esdf, bcfg or BsplineConfig())
+
+
+def _bspline_trajectory(start: np.ndarray, legs: list[Leg], model: RobotModel, cfg: PathConfig, esdf: Esdf,
+                        bcfg: BsplineConfig) -> tuple[SampledTrajectory, BsplineReport]:
     start = np.asarray(start, float)
     report = BsplineReport()
     v = min(bcfg.v_max, model.v_max)
@@ -494,20 +516,6 @@ def bspline_trajectory(start: np.ndarray, legs: list[Leg], model: RobotModel, cf
 
 
 _warned_no_esdf = False
-_blas_controller = None
-
-
-def _single_blas_thread():
-    """Context limiting BLAS to one thread (L-BFGS-B on ~40 variables is 5-10x slower with idle-spinning BLAS threads
-    on a busy machine); a no-op without threadpoolctl."""
-    global _blas_controller
-    try:
-        from threadpoolctl import ThreadpoolController
-    except ImportError:  # pragma: no cover - optional
-        return contextlib.nullcontext()
-    if _blas_controller is None:
-        _blas_controller = ThreadpoolController()
-    return _blas_controller.limit(limits=1, user_api="blas")
 
 
 def bspline_backend(start: np.ndarray, legs: list[Leg], model: RobotModel, cfg: PathConfig, *, esdf: Esdf | None = None,
@@ -523,8 +531,10 @@ def bspline_backend(start: np.ndarray, legs: list[Leg], model: RobotModel, cfg: 
             log.warning("bspline backend: no ESDF given (keyword esdf= or bspline_context); using the polyline backend")
             _warned_no_esdf = True
         return polyline_backend(start, legs, model, cfg)
-    with _single_blas_thread():
-        trajectory, report = bspline_trajectory(start, legs, model, cfg, esdf, bspline_cfg)
+    trajectory, report = bspline_trajectory(start, legs, model, cfg, esdf, bspline_cfg)
     if report.fallbacks:
         log.debug("bspline: %d of %d legs fell back to the polyline", report.fallbacks, len(report.legs))
     return trajectory
+
+
+bspline_backend.uses_esdf = True  # plan_paths may pass esdf= to backends that declare this

@@ -27,10 +27,10 @@ The start whose local optimum has the lowest J wins.
 modes table of `assign_modes`; None: one merged pool of all tasks and robots, variants V1-V4) with
 method 'improved', 'dong' or 'plain'. A mode with tasks but no robot leaves its tasks unassigned this
 iteration (logged); a mode with robots but no task leaves them idle. Given a reachability matrix
-(N, R), tasks no robot of the pool reaches are left out of the clustering and go to their nearest robot
-of the pool (plan_paths drops them and records them as unreachable), robots that reach none of the
-pool's tasks get no cluster, and a clustered task whose robot cannot reach it moves to the nearest robot
-of the pool that can.
+(N, R), the pool splits by reachability: robots that reach the same tasks (one traversable component)
+form a group, each task joins the group of the nearest robot that reaches it, and each group's tasks are
+clustered among its robots (robots that reach none of the pool's tasks get none); tasks no robot of the
+pool reaches go to their nearest robot of the pool (plan_paths drops them and records them as unreachable).
 """
 
 from __future__ import annotations
@@ -379,28 +379,30 @@ def cluster_by_mode(tasks: pa.Table, modes: pa.Table | None, robot_states: np.nd
         X = xy[task_idx]
         Rxy = states[robots, :2]
         sub = reachable[np.ix_(task_idx, robots)] if reachable is not None else np.ones((len(task_idx), len(robots)), bool)
-        reached = sub.any(axis=1)  # tasks no robot of the pool reaches are left out of the clustering ...
-        useful = np.flatnonzero(sub.any(axis=0))  # ... and so are robots that reach none of the pool's tasks
-        local_robot = np.linalg.norm(X[:, None, :] - Rxy[None], axis=2).argmin(axis=1)  # (their nearest robot)
-        if reached.any():
-            Xr = X[reached]
+        local_robot = np.linalg.norm(X[:, None, :] - Rxy[None], axis=2).argmin(axis=1)
+        reached = sub.any(axis=1)
+        if (~reached).any():  # no robot of the pool reaches them: their nearest robot (plan_paths drops them)
+            log.debug("%d %s tasks no robot of the mode reaches go to their nearest robot", int((~reached).sum()), mode)
+        # robots with the same reachable set (one traversable component) share their tasks; each task joins the
+        # group of the nearest robot that reaches it; robots that reach none of the pool's tasks get nothing
+        dist = np.where(sub, np.linalg.norm(X[:, None, :] - Rxy[None], axis=2), np.inf)
+        owner = dist.argmin(axis=1)
+        _, group_of_robot = np.unique(sub.T, axis=0, return_inverse=True)
+        group_of_robot = group_of_robot.reshape(-1)
+        objective = 0.0
+        for g in np.unique(group_of_robot[owner[reached]]):
+            members = np.flatnonzero(group_of_robot == g)
+            rows = np.flatnonzero(reached & (group_of_robot[owner] == g))
+            Xg, Rg = X[rows], Rxy[members]
             if method == "plain":
-                res = plain_kmeans(Xr, Rxy[useful], plain_cfg or ClusterConfig(seed=cfg.seed))
+                res = plain_kmeans(Xg, Rg, plain_cfg or ClusterConfig(seed=cfg.seed))
             elif method == "dong":
-                res = dong_capacity_kmeans(Xr, Rxy[useful], cfg)
+                res = dong_capacity_kmeans(Xg, Rg, cfg)
             else:
-                res = improved_kmeans(Xr, Rxy[useful], cfg)
-            local_robot[reached] = useful[res.robot_of_cluster[res.labels]]
-            timings[f"objective_{mode}"] = float(res.objective)
-        if (~reached).any():
-            log.debug("%d %s tasks no robot of the mode reaches go to their nearest robot (plan_paths drops them)",
-                      int((~reached).sum()), mode)
-        bad = reached & ~sub[np.arange(len(task_idx)), local_robot]
-        if bad.any():
-            dist = np.linalg.norm(X[bad, None, :] - Rxy[None], axis=2)
-            dist[~sub[bad]] = np.inf
-            local_robot[bad] = dist.argmin(axis=1)
-            log.debug("%d %s tasks moved to a robot of the mode that can reach them", int(bad.sum()), mode)
+                res = improved_kmeans(Xg, Rg, cfg)
+            local_robot[rows] = members[res.robot_of_cluster[res.labels]]
+            objective += res.objective
+        timings[f"objective_{mode}"] = float(objective)
         robot_of_task[task_idx] = robots[local_robot]
         # clusters are matched one-to-one to robots: a task's cluster id is that of its robot's cluster
         cluster_of_task[task_idx] = next_cluster + local_robot

@@ -183,3 +183,35 @@ def test_config_validation_and_unregistered_backend():
     if "bspline" not in TRAJECTORY_BACKENDS:
         with pytest.raises(ConfigError, match="trajectory_backend"):
             plan_paths(esdf, start[None], tasks, assignment, PathConfig(trajectory_backend="bspline"), ROBOT)
+
+
+def test_one_spline_passes_through_several_tasks_without_stopping():
+    states = np.full((60, 40, 25), FREE, np.int8)
+    states[:, :, 0] = OCCUPIED
+    states[[0, -1], :, :] = OCCUPIED
+    states[:, [0, -1], :] = OCCUPIED
+    start = np.array([0.8, 0.8, 1.0, 0.0, 0.0])
+    esdf = esdf_of(states, start[None, :2])
+    targets = [np.array([2.5, 0.8, 1.0, 0.0, 0.0]), np.array([4.0, 1.5, 1.0, 0.4, 0.0]), np.array([4.5, 3.0, 1.0, 1.2, -0.2])]
+    legs, prev = [], start
+    for k, tgt in enumerate(targets):
+        legs.append(Leg(np.stack([prev[:2], tgt[:2]]), tgt, 20 + k))
+        prev = tgt
+    cfg = PathConfig(l_exec=20.0, max_views_per_robot=100)
+    traj, report = bspline_trajectory(start, legs, MODEL, cfg, esdf)
+    assert report.mode == "single" and report.splines[0].max_waypoint_error <= BsplineConfig().waypoint_tolerance
+    assert traj.tasks_reached == [20, 21, 22]
+    np.testing.assert_allclose(traj.states[-1], targets[-1], atol=1e-9)
+    # at the intermediate tasks the robot keeps moving
+    xy, t = traj.states[:, :2], traj.t_s
+    for tgt in targets[:2]:
+        k = int(np.argmin(np.linalg.norm(xy - tgt[:2], axis=1)))
+        assert np.linalg.norm(xy[k] - tgt[:2]) <= 0.1
+        speed = np.linalg.norm(xy[k + 1] - xy[k - 1]) / (t[k + 1] - t[k - 1])
+        assert speed > 0.2
+    # quicker than stopping at every task (one rest-to-rest spline per leg)
+    stops = sum(np.linalg.norm(leg.points[1] - leg.points[0]) / 0.5 + 2 * 0.5 / 0.5 for leg in legs)
+    assert traj.t_s[-1] < stops
+    # a view at each task
+    for tgt in targets:
+        assert np.any(np.all(np.isclose(traj.states[traj.is_view][:, 3:], tgt[3:]), axis=1))

@@ -201,3 +201,18 @@ def test_config_validation():
         ImprovedKMeansConfig(weight_count=-1).validate()
     with pytest.raises(ConfigError):
         ImprovedKMeansConfig(n_init=0).validate()
+
+
+def test_tasks_are_clustered_among_the_robots_of_their_component():
+    rng = np.random.default_rng(5)
+    left, right = rng.uniform([0, 0], [4, 6], (20, 2)), rng.uniform([10, 0], [14, 6], (4, 2))
+    tasks = tasks_table(np.concatenate([left, right]))
+    robots = robots_at([[1, 1], [3, 5], [11, 1], [13, 5]])
+    component_of_task = np.r_[np.zeros(20, int), np.ones(4, int)]
+    reachable = component_of_task[:, None] == np.array([0, 0, 1, 1])[None, :]
+    for method in ("improved", "dong", "plain"):
+        a = cluster_by_mode(tasks, None, robots, CFG, method, reachable).assignment
+        robot = np.array(a["robot"].to_pylist())
+        assert set(robot[:20]) == {0, 1} and set(robot[20:]) == {2, 3}
+    counts = np.bincount(cluster_by_mode(tasks, None, robots, CFG, "improved", reachable).assignment["robot"].to_numpy())
+    assert counts.tolist()[:2] in ([10, 10], [9, 11], [11, 9]) and counts[2:].tolist() == [2, 2]
