@@ -137,7 +137,18 @@ def run_loop(scene_name: str, n_robots: int, variant_name: str, width: int, heig
             "seen": float(perception.seen.mean()), "mean_u": float(perception.uncertainty.mean())}
 
 
+def warm_up() -> None:
+    """First calls of OR-tools routing and L-BFGS-B cost up to ~1.5 s once per process: pay them before timing."""
+    from scipy.optimize import minimize
+
+    from scanfleet.stages.paths import solve_ortools
+
+    solve_ortools(np.random.default_rng(0).uniform(1, 10, (16, 16)), 0.0)
+    minimize(lambda z: (float((z * z).sum()), 2 * z), np.ones(4), jac=True, method="L-BFGS-B")
+
+
 def report(args) -> None:
+    warm_up()
     print(f"{args.scene}, {args.robots} robots, {args.width}x{args.height} px, budget {args.budget} views, "
           f"{args.points} ground-truth surface points")
     head = ["T_task", "T_colla", "sum", "T_sr", "T_sr p90", "T_sr max", "shared", "rec_tasks", "cluster", "n_exp", "n_rec"]

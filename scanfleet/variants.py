@@ -121,11 +121,11 @@ VARIANTS: dict[str, Variant] = {
     "V5": Variant(
         "V5", "V4 + mode assignment; each mode's tasks clustered with Dong et al. 2019's capacity model (count balance only)",
         recon_source="semantic", mode_assignment=True, clustering="dong", run_overrides={"tasks.use_pitch": True},
-        method_overrides={"recon_tasks.source": "semantic"}),
+        method_overrides={"recon_tasks.source": "semantic", "improved_kmeans.capacity_model": "dong"}),
     "V6": Variant(
         "V6", "the full method: V5 with the improved K-means (count and internal-distance balance) and B-spline trajectories",
         recon_source="semantic", mode_assignment=True, clustering="improved", run_overrides={"tasks.use_pitch": True},
-        method_overrides={"recon_tasks.source": "semantic"}),
+        method_overrides={"recon_tasks.source": "semantic", "improved_kmeans.capacity_model": "improved"}),
 }
 
 DEFAULT_VARIANT = "V6"

@@ -37,6 +37,8 @@ def test_overrides_apply_to_the_run_config_and_the_method_sections():
         method = variant.method_config()
         if variant.recon_source is not None:
             assert method.recon_tasks.source == variant.recon_source
+        if variant.clustering in ("dong", "improved"):
+            assert method.improved_kmeans.capacity_model == variant.clustering
         assert set(variant.overrides()) >= set(variant.run_overrides)
     assert get_variant("v3") is VARIANTS["V3"]
     with pytest.raises(ConfigError, match="V1"):

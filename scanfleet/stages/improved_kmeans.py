@@ -8,7 +8,8 @@ clusters, one per robot of that mode, and matches robots to clusters, minimising
 with w_r the centroid of cluster r's tasks, D_r the sum of the Euclidean (xy) distances of its tasks
 to w_r, gamma the distance from its matched robot to w_r, N_r its task count, N_mean = N / K and
 D_mean the mean of the D_r (all weights 1 by default, as in the paper). Dong et al. 2019's capacity
-model (variant V5) is the same objective without the internal-distance balance (w_B = 0).
+model (variant V5, `capacity_model='dong'`) is the same objective without the internal-distance balance
+(w_B = 0), optimised the same way.
 
 Optimisation (deterministic for a seed):
 1. starting clusterings: the plain K-means of `scanfleet.stages.cluster.kmeans` (the baseline's own
@@ -69,7 +70,8 @@ class KMeansResult(NamedTuple):
 # ---------------------------------------------------------------------------------------------
 
 def _weights(cfg: ImprovedKMeansConfig) -> tuple[float, float, float, float]:
-    return cfg.weight_internal, cfg.weight_robot, cfg.weight_count, cfg.weight_balance
+    balance = 0.0 if cfg.capacity_model == "dong" else cfg.weight_balance
+    return cfg.weight_internal, cfg.weight_robot, cfg.weight_count, balance
 
 
 def _centroids(X: np.ndarray, labels: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -306,7 +308,7 @@ def dong_capacity_kmeans(tasks_xy: np.ndarray, robot_xy: np.ndarray, cfg: Improv
     """Dong et al. 2019's capacity model (moving cost + task-count balance, no internal-distance balance), same optimiser."""
     from dataclasses import replace
 
-    return improved_kmeans(tasks_xy, robot_xy, replace(cfg, weight_balance=0.0))
+    return improved_kmeans(tasks_xy, robot_xy, replace(cfg, capacity_model="dong"))
 
 
 def _canonical(labels: np.ndarray) -> np.ndarray:

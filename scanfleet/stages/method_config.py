@@ -107,7 +107,10 @@ class ImprovedKMeansConfig:
     weight_count: float = 1.0
     """w_N: weight of (N_r - N_mean)^2, the task-count balance (tasks squared)."""
     weight_balance: float = 1.0
-    """w_B: weight of |D_r - D_mean|, the internal-distance balance (m); 0 gives Dong et al.'s capacity model (V5)."""
+    """w_B: weight of |D_r - D_mean|, the internal-distance balance (m)."""
+    capacity_model: str = "improved"
+    """'improved' (the paper: task-count and internal-distance balance) or 'dong' (Dong et al. 2019, variant V5:
+    task-count balance only, i.e. w_B = 0); `cluster_by_mode(method='dong')` sets 'dong' itself."""
     n_init: int = 3
     """Starting clusterings: the plain K-means of `scanfleet.stages.cluster` (same seed), robot-seeded Lloyd, and
     n_init - 2 more k-means++ restarts; each is improved by local search and the lowest objective wins."""
@@ -123,6 +126,8 @@ class ImprovedKMeansConfig:
     def validate(self) -> None:
         weights = (self.weight_internal, self.weight_robot, self.weight_count, self.weight_balance)
         _require(all(w >= 0 for w in weights), "improved_kmeans weights must be non-negative")
+        _require(self.capacity_model in ("improved", "dong"),
+                 f"improved_kmeans.capacity_model must be 'improved' or 'dong', not {self.capacity_model!r}")
         _require(self.n_init >= 1 and self.lloyd_iter >= 1, "improved_kmeans.n_init and lloyd_iter must be at least 1")
         _require(self.max_moves >= 0 and self.swap_neighbours >= 0, "improved_kmeans.max_moves and swap_neighbours must be >= 0")
 

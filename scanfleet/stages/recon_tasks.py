@@ -9,6 +9,7 @@ C_min <= objectness <= C_max. For each, in increasing instance id:
 3. POIs: the most uncertain point of S^d_i, then repeatedly the most uncertain remaining point at least
    d_POI (3D) from every POI picked so far, until none is left (ties: the earlier point); only points
    with uncertainty above `min_uncertainty` qualify, so an instance with no uncertain point has no POI;
+   over all instances at most `max_pois` POIs are kept per iteration, the most uncertain;
 4. candidate viewpoints per POI: rings of `radii` around it in the plane at camera height, every
    `angle_step_deg`, each looking at the POI (yaw) and pitched toward it (clipped to the camera's limits,
    plus `pitch_offsets_deg`); a candidate is kept when its cell is reachable on the ESDF (known free,
@@ -28,7 +29,8 @@ downsampled points within `surface_radius` of it.
 All POIs of an iteration are scored together by the batched branch and bound of the exploration tasks:
 a candidate's frustum-only sum bounds its gain from above (occlusion only removes points), so the
 candidates of a POI are ray cast in decreasing order of that bound until the best exact gain reaches the
-next bound; the result equals scoring every candidate (up to ties).
+next bound; the result equals scoring every candidate (up to ties). The frustum test runs in float32
+on one batched matrix product; the winner's gain is recomputed in float64 over its visible points.
 """
 
 from __future__ import annotations

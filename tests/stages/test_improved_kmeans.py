@@ -59,8 +59,10 @@ def test_improved_kmeans_balances_counts_and_internal_distances_better_than_plai
     assert improved.objective < J_plain and improved.objective < J_dong
     assert improved.objective == pytest.approx(cluster_objective(X, robots, improved.labels, CFG, improved.robot_of_cluster))
     # Dong's own objective (no |D_r - D_mean| term) is also at least as low as plain K-means'
-    no_balance = ImprovedKMeansConfig(weight_balance=0.0)
+    no_balance = ImprovedKMeansConfig(capacity_model="dong")
     assert dong.objective <= cluster_objective(X, robots, plain.labels, no_balance, plain.robot_of_cluster) + 1e-9
+    assert dong.objective == pytest.approx(cluster_objective(X, robots, dong.labels, ImprovedKMeansConfig(weight_balance=0.0),
+                                                             dong.robot_of_cluster))
 
 
 def test_improved_kmeans_never_loses_to_plain_kmeans_on_random_instances():
@@ -201,6 +203,8 @@ def test_config_validation():
         ImprovedKMeansConfig(weight_count=-1).validate()
     with pytest.raises(ConfigError):
         ImprovedKMeansConfig(n_init=0).validate()
+    with pytest.raises(ConfigError):
+        ImprovedKMeansConfig(capacity_model="acams").validate()
 
 
 def test_tasks_are_clustered_among_the_robots_of_their_component():
