@@ -787,7 +787,12 @@ def _coerce(value: Any, target: Any, key: str) -> Any:
             return None
         return _coerce(value, args[0], key)
     if origin is tuple:
-        items = value.split(",") if isinstance(value, str) else list(value)
+        if isinstance(value, str):
+            items = value.split(",")
+        elif isinstance(value, (list, tuple)):
+            items = list(value)
+        else:
+            raise ConfigError(f"{key}: expected a list (or comma-separated values), not {value!r}")
         item_type = typing.get_args(target)[0]
         return tuple(_coerce(v, item_type, key) for v in items)
     try:
@@ -815,7 +820,7 @@ def _coerce(value: Any, target: Any, key: str) -> Any:
             return number
         if target is str:
             return str(value)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise ConfigError(f"{key}: cannot read {value!r} as {getattr(target, '__name__', target)}") from None
     raise ConfigError(f"{key}: unsupported field type {target}")
 
@@ -880,7 +885,10 @@ def load_config_file(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"config file {path} does not exist")
-    text = path.read_text()
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise ConfigError(f"config file {path} is not UTF-8 text; save it as UTF-8 JSON or TOML") from None
     try:
         if path.suffix == ".toml":
             import tomllib
@@ -892,7 +900,10 @@ def load_config_file(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"config file {path} could not be parsed: {exc}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"config file {path} must hold a table/object at its top level")
-    return _flatten(data)
+    try:
+        return _flatten(data)
+    except RecursionError:
+        raise ConfigError(f"config file {path} is nested too deeply; config keys are at most section.sub.key") from None
 
 
 def build_config(preset: str = "default", config_file: str | None = None, overrides: dict[str, Any] | None = None) -> RunConfig:

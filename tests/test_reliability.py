@@ -23,6 +23,7 @@ SMOKE = {"capture.view_budget": 36}
 
 
 MEASURED = ("planning_times",)  # wall-clock measurements: the only artifacts that differ between identical runs
+TIMED_COLUMNS = {"training_log": "seconds"}  # logs whose other columns must match exactly
 
 
 def _artifact_hashes(run_dir: Path) -> dict[str, str]:
@@ -35,6 +36,9 @@ def _artifact_hashes(run_dir: Path) -> dict[str, str]:
     hashes = {}
     for marker in sorted(run_dir.glob("iter_*/*/_done.json")):
         for name, digest in json.loads(marker.read_text())["outputs"].items():
+            if name in TIMED_COLUMNS:
+                table = pq.read_table(marker.parent / f"{name}.parquet").drop([TIMED_COLUMNS[name]])
+                digest = json.dumps(table.to_pydict(), sort_keys=True, default=str)
             if name not in MEASURED:
                 hashes[f"{marker.parent.relative_to(run_dir)}/{name}"] = digest
     for path in sorted((run_dir / "final").glob("*.parquet")):

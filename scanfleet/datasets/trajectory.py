@@ -92,8 +92,15 @@ def _read_table(path: Path) -> pa.Table:
 def load_trajectory(path: str | Path, n_robots: int | None = None) -> Trajectory:
     """Read and validate a trajectory file; a clear InputError names any missing column or bad row."""
     path = Path(path)
-    table = _read_table(path)
-    names = set(table.column_names)
+    try:
+        table = _read_table(path)
+        column_names = list(table.column_names)
+    except UnicodeDecodeError:
+        raise InputError(f"trajectory file {path}: the header is not UTF-8 text") from None
+    duplicates = sorted({c for c in column_names if column_names.count(c) > 1})
+    if duplicates:
+        raise InputError(f"trajectory file {path} names the columns {duplicates} more than once; keep one of each")
+    names = set(column_names)
     if set(VIEWPOINT_COLUMNS) <= names:
         layout = VIEWPOINT_COLUMNS
     elif set(POSE_COLUMNS) <= names:
@@ -108,7 +115,7 @@ def load_trajectory(path: str | Path, n_robots: int | None = None) -> Trajectory
         raise InputError(f"trajectory file {path} has no rows")
     try:
         values = {c: table[c].to_numpy(zero_copy_only=False).astype(np.float64) for c in layout}
-    except (ValueError, pa.ArrowInvalid) as exc:
+    except (ValueError, TypeError, pa.ArrowInvalid, pa.ArrowNotImplementedError) as exc:
         raise InputError(f"trajectory file {path}: non-numeric values ({exc})") from None
     for column, v in values.items():
         bad = np.flatnonzero(~np.isfinite(v))
@@ -117,8 +124,8 @@ def load_trajectory(path: str | Path, n_robots: int | None = None) -> Trajectory
             raise InputError(f"trajectory file {path}: column {column!r} has NaN/inf or empty values in data rows {rows}"
                              + (" and more" if len(bad) > 5 else "") + "; fix or remove those rows")
     robot = values["robot"]
-    if np.any(robot < 0) or np.any(robot != np.round(robot)):
-        raise InputError(f"trajectory file {path}: 'robot' must hold non-negative integers (0, 1, ...)")
+    if np.any(robot < 0) or np.any(robot != np.round(robot)) or np.any(robot >= 65536):
+        raise InputError(f"trajectory file {path}: 'robot' must hold small non-negative integers (0, 1, ...)")
     robot = robot.astype(np.int32)
     if n_robots is not None and robot.max() >= n_robots:
         raise InputError(f"trajectory file {path} has views for robot {robot.max()} but the run has --robots {n_robots}; "
@@ -133,7 +140,16 @@ def load_trajectory(path: str | Path, n_robots: int | None = None) -> Trajectory
         trans = np.stack([values[c] for c in ("tx", "ty", "tz")], axis=1)
         poses = np.stack([pose_from_translation_quat(t, q) for t, q in zip(trans, quats)])
     if "time_ns" in names:
-        time_ns = table["time_ns"].to_numpy(zero_copy_only=False).astype(np.int64)
+        try:
+            times = table["time_ns"].to_numpy(zero_copy_only=False).astype(np.float64)
+        except (ValueError, TypeError, pa.ArrowInvalid, pa.ArrowNotImplementedError):
+            raise InputError(f"trajectory file {path}: 'time_ns' must hold integer nanoseconds") from None
+        bad = np.flatnonzero(~np.isfinite(times) | (np.abs(times) >= 2.0**62))
+        if len(bad):
+            raise InputError(f"trajectory file {path}: 'time_ns' is empty, NaN or out of range in data rows "
+                             f"{', '.join(str(i + 1) for i in bad[:5])}")
+        time_ns = table["time_ns"].to_numpy(zero_copy_only=False).astype(np.int64) if pa.types.is_integer(table["time_ns"].type) \
+            else np.round(times).astype(np.int64)
     else:
         time_ns = np.zeros(len(robot), np.int64)
         for r in np.unique(robot):

@@ -134,16 +134,19 @@ def test_a_changed_bag_is_replayed_again_and_a_failing_one_is_retried_then_left(
     assert replay.calls[-1] == "a.bag" and pending_bags(bags, out, 5) == []
 
 
-def test_watch_bags_flow_fails_when_a_replay_fails_and_the_default_replay_is_a_clear_error(tmp_path):
+def test_watch_bags_flow_fails_when_a_replay_fails_and_the_default_replay_resolves(tmp_path):
     bags, out = tmp_path / "bags", tmp_path / "runs"
     bags.mkdir()
     _bag(bags / "bad.bag")
     with pytest.raises(ScanfleetError, match="1 of 1 replays failed"):
         watch_bags.fn(str(bags), str(out), replay=StandInReplay(), settle_s=5)
     assert json.loads(ledger_path(out).read_text())
-    with pytest.raises(ConfigError, match="replay flow is not written yet"):
-        resolve_replay(DEFAULT_REPLAY)
+    from scanfleet.flows.replay import replay_flow
+
+    assert resolve_replay(DEFAULT_REPLAY) is replay_flow
     assert resolve_replay("os.path:join") is os.path.join
+    with pytest.raises(ConfigError):
+        resolve_replay("scanfleet.no_such_module:replay")
 
 
 # -- a real server --------------------------------------------------------------------------------
