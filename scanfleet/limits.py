@@ -8,24 +8,27 @@ Two guards:
 - the process guard (`memory_guard`): the resident set size of this process against a cap, for
   stage boundaries and long loops.
 
-Memory of the TSDF map, measured (Open3D 0.20 CPU build, x86-64, `measure_tsdf_block_bytes`, RSS
-before and after creating a VoxelBlockGrid and activating N blocks, N = 20,000 to 100,000):
+Memory of the TSDF map, measured (Open3D 0.20 CPU build, x86-64, Python 3.11; `measure_tsdf_block_bytes`
+in a fresh process: RSS before and after creating a VoxelBlockGrid of N blocks and activating them all,
+N = 20,000, 50,000 and 100,000):
 
 - Open3D allocates *and zeroes* the attribute buffers of the whole hash capacity when the grid is
   made: `tsdf.block_count` blocks of 12 bytes per voxel (tsdf float32 4 + weight uint16 2 + colour
   3 x uint16 6) x block_resolution^3, i.e. 6,144 B per block at resolution 8, 768 B at 4, 49,152 B
-  at 16. The default `tsdf.block_count` of 40,000 is thus about 246 MB before the first frame.
-- The hash map adds about 130 B per block (7.5 B per capacity slot plus 122 B per active block:
-  keys, buffer indices and the TBB hash nodes). Measured totals at full occupancy: 6,274 B per block
-  at resolution 8 (6,144 + 130), 898 B at 4 (768 + 130).
-- When a frame needs more blocks than the capacity, Open3D rehashes to
-  max(2 x capacity, needed) blocks: the new buffers are allocated (and zeroed) while the old ones
-  are still held, so memory steps up by about 3x the old capacity's bytes for a moment (measured:
-  40,000 -> 80,000 blocks at resolution 8 went from 406 MB RSS to a 787 MB peak and 653 MB after).
+  at 16. The default `tsdf.block_count` of 40,000 is thus about 240 MB before the first frame.
+- The hash map adds 134 B per block at N = 100,000 (151 B at 20,000, fixed costs amortised): about
+  8-20 B per capacity slot plus 124-130 B per active block (keys, buffer indices, TBB hash nodes).
+  Measured totals at full occupancy: 6,278 / 6,279 / 6,295 B per block at resolution 8 for
+  N = 100k / 50k / 20k, 902 / 903 / 919 B at 4, 49,303 B at 16 (N = 20k). The model uses 136 B.
+- When size + the blocks a frame touches (new or not: Open3D counts every key passed) exceed the
+  capacity, Open3D rehashes to max(2 x capacity, size + touched) blocks. The new buffers are
+  allocated (and zeroed) while the old ones are still held, so for a moment the map takes old + new
+  capacity (measured, resolution 8, 40,000 -> 80,000 blocks: process RSS 387 MB before, a 751 MB
+  peak, 623 MB after). A frame that adds no new block can thus still double the map.
 
-So the map's memory is capacity x `tsdf_block_bytes(cfg)` (a slight overestimate: the ~122 B
+So the map's memory is capacity x `tsdf_block_bytes(cfg)` (a slight overestimate: the ~125 B
 node overhead only exists for active blocks), and the check counts the peak of a growth step
-(old + new capacity) against the cap.
+(old + new capacity) against the cap. MB here and in the messages is 2^20 bytes.
 """
 
 from __future__ import annotations
@@ -45,14 +48,14 @@ MB = 1 << 20
 TSDF_VOXEL_BYTES = 4 + 2 + 3 * 2
 """Bytes per voxel of the TSDF attributes: tsdf float32, weight uint16, colour 3 x uint16."""
 
-TSDF_HASH_OVERHEAD_BYTES = 130
+TSDF_HASH_OVERHEAD_BYTES = 136
 """Measured hash-map bytes per block on top of the voxels (key, buffer index, hash node); see the module doc."""
 
 
 def tsdf_block_bytes(cfg: "TsdfConfig") -> int:
-    """Bytes one TSDF block takes: 12 B per voxel x block_resolution^3 + the measured hash overhead (130 B).
+    """Bytes one TSDF block takes: 12 B per voxel x block_resolution^3 + the measured hash overhead (136 B).
 
-    6,274 B at the default resolution 8 (6,274 B measured), 898 B at 4 (898 B measured).
+    6,280 B at the default resolution 8 (6,278 B measured at 100,000 blocks), 904 B at 4 (902 B measured).
     """
     return TSDF_VOXEL_BYTES * int(cfg.block_resolution) ** 3 + TSDF_HASH_OVERHEAD_BYTES
 
@@ -64,8 +67,14 @@ def tsdf_max_blocks(cfg: "TsdfConfig", max_bytes: int | None) -> int | None:
     return int(max_bytes) // tsdf_block_bytes(cfg)
 
 
-def grown_capacity(capacity: int, needed: int) -> int:
-    """Open3D's hash capacity after inserting up to `needed` blocks: unchanged if they fit, else max(2 x capacity, needed)."""
+def grown_capacity(capacity: int, size: int, incoming: int) -> int:
+    """Open3D's hash capacity after activating `incoming` keys in a map of `size` blocks.
+
+    Open3D (HashMap::Insert) rehashes when size + the number of keys passed exceeds the capacity,
+    counting keys that are already in the map, to max(2 x capacity, size + keys); so a frame that
+    adds no new block can still double the map.
+    """
+    needed = size + incoming
     return capacity if needed <= capacity else max(2 * capacity, needed)
 
 
@@ -120,14 +129,14 @@ def check_tsdf_capacity(tsdf_map: "TsdfMap", max_bytes: int | None, incoming=Non
         return
     _, found = hashmap.find(keys)
     new_blocks = int(keys.shape[0]) - int(found.to(o3c.int64).sum().item())
-    grown = grown_capacity(capacity, size + new_blocks)
+    grown = grown_capacity(capacity, size, int(keys.shape[0]))
     if grown == capacity:
         return
     peak = (capacity + grown) * per_block
     if peak > max_bytes:
         raise ResourceLimitError(
             f"TSDF map memory cap reached: the map uses {_mb(current)} ({size:,} of {capacity:,} blocks of {per_block:,} B in use) "
-            f"and the next frame needs {new_blocks:,} new blocks, which grows the hash map to {grown:,} blocks = "
+            f"and the next frame touches {int(keys.shape[0]):,} blocks ({new_blocks:,} new), which grows the hash map to {grown:,} blocks = "
             f"{_mb(grown * per_block)} ({_mb(peak)} while it grows), above the cap of {_mb(max_bytes)} (limits.max_map_mb). "
             "The map was not changed. " + _fix(cfg, max_bytes))
 
