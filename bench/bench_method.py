@@ -1,7 +1,7 @@
 """Method timings on a closed loop: per-iteration T_task, T_colla and per-robot T_sr medians for variants V4, V5, V6.
 
-    .venv/bin/python bench/bench_method.py                         # apartment, 4 robots, 300 views, V4 V5 V6
-    .venv/bin/python bench/bench_method.py --variants V1,V6 --budget 600
+    .venv/bin/python bench/bench_method.py                         # apartment, 4 robots, 600 views, V4 V5 V6
+    .venv/bin/python bench/bench_method.py --variants V1,V3,V6 --budget 300
     .venv/bin/python bench/bench_method.py --scene studio --robots 2 --budget 60
 
 The loop has no Prefect, no 3DGS and no segmentation: the views are rendered by the ray-casting
@@ -14,7 +14,8 @@ within 5 cm); each mesh instance is an instance with its category as label and o
 [C_min, C_max] = [0.2, 0.6]. Each iteration runs `plan_variant_iteration`: T_task = ESDF + frontiers +
 exploration viewpoints + reconstruction tasks, T_colla = reachability + modes + clustering, T_sr = one
 robot's ATSP tour and B-spline trajectory (`shared` is the grid graph built once for all robots).
-Targets on the project's 2-core machine: T_task + T_colla < 0.15 s and T_sr < 0.1 s per robot.
+Targets on the project's 2-core machine: T_task + T_colla < 0.15 s and T_sr < 0.1 s per robot. Wall times
+depend on what else runs: the last column is the planning calls' CPU time over their wall time.
 """
 
 from __future__ import annotations
@@ -117,9 +118,14 @@ def run_loop(scene_name: str, n_robots: int, variant_name: str, width: int, heig
     rows, t_sr = [], []
     state = None
     t_loop = time.perf_counter()
+    cpu = wall = 0.0
     while n_views < budget:
+        surface = perception.inputs()
+        w0, c0 = time.perf_counter(), time.process_time()
         out = plan_variant_iteration(variant, grid, state, fleet.viewpoints, planning, robot, sensor,
-                                     surface=perception.inputs(), start_time_s=fleet.time_s)
+                                     surface=surface, start_time_s=fleet.time_s)
+        wall += time.perf_counter() - w0
+        cpu += time.process_time() - c0
         state = out.frontier_state
         tm = out.timings
         rows.append((tm["T_task"], tm["T_colla"], tm["paths_shared_s"], tm["esdf_s"], tm["frontiers_s"], tm["viewpoints_s"],
@@ -134,7 +140,8 @@ def run_loop(scene_name: str, n_robots: int, variant_name: str, width: int, heig
         fleet.advance(out.paths.robot_states, out.paths.duration_s, out.paths.path_length_m)
     return {"rows": np.array(rows).reshape(-1, 11), "t_sr": np.array(t_sr), "views": n_views,
             "loop_s": time.perf_counter() - t_loop, "path_length": fleet.path_length_m,
-            "seen": float(perception.seen.mean()), "mean_u": float(perception.uncertainty.mean())}
+            "seen": float(perception.seen.mean()), "mean_u": float(perception.uncertainty.mean()),
+            "cpu_share": cpu / max(wall, 1e-9)}
 
 
 def warm_up() -> None:
@@ -152,7 +159,7 @@ def report(args) -> None:
     print(f"{args.scene}, {args.robots} robots, {args.width}x{args.height} px, budget {args.budget} views, "
           f"{args.points} ground-truth surface points")
     head = ["T_task", "T_colla", "sum", "T_sr", "T_sr p90", "T_sr max", "shared", "rec_tasks", "cluster", "n_exp", "n_rec"]
-    print(f"{'variant':<8s}{'iters':>6s}" + "".join(f"{h:>10s}" for h in head) + f"{'seen':>7s}{'path m':>8s}{'loop s':>8s}")
+    print(f"{'variant':<8s}{'iters':>6s}" + "".join(f"{h:>10s}" for h in head) + f"{'seen':>7s}{'path m':>8s}{'loop s':>8s}{'cpu/wall':>9s}")
     for name in args.variants.split(","):
         res = run_loop(args.scene, args.robots, name.strip(), args.width, args.height, args.budget, args.points)
         rows, t_sr = res["rows"], res["t_sr"]
@@ -160,8 +167,9 @@ def report(args) -> None:
         vals = [med[0], med[1], np.median(rows[:, 0] + rows[:, 1]) if len(rows) else 0.0, np.median(t_sr),
                 np.percentile(t_sr, 90), t_sr.max(), med[2], med[6], med[8], med[9], med[10]]
         print(f"{name:<8s}{len(rows):>6d}" + "".join(f"{v:>10.4f}" if k < 9 else f"{v:>10.0f}" for k, v in enumerate(vals))
-              + f"{res['seen']:>7.3f}{res['path_length'].sum():>8.1f}{res['loop_s']:>8.1f}")
-    print("medians over iterations (s); T_sr over robot-iterations; targets: T_task + T_colla < 0.15 s, T_sr < 0.1 s")
+              + f"{res['seen']:>7.3f}{res['path_length'].sum():>8.1f}{res['loop_s']:>8.1f}{res['cpu_share']:>9.2f}")
+    print("medians over iterations (s); T_sr over robot-iterations; targets: T_task + T_colla < 0.15 s, T_sr < 0.1 s;")
+    print("cpu/wall: process CPU time over wall time of the planning calls (well below 1: other processes share the cores)")
 
 
 def main() -> None:
@@ -169,7 +177,7 @@ def main() -> None:
     parser.add_argument("--scene", default="apartment")
     parser.add_argument("--robots", type=int, default=4)
     parser.add_argument("--variants", default="V4,V5,V6")
-    parser.add_argument("--budget", type=int, default=300)
+    parser.add_argument("--budget", type=int, default=600)
     parser.add_argument("--points", type=int, default=60000)
     parser.add_argument("--width", type=int, default=160)
     parser.add_argument("--height", type=int, default=96)
