@@ -95,6 +95,13 @@ def run(scene: Optional[str] = SceneOpt, robots: Optional[int] = RobotsOpt, pres
         if resume:
             cfg = resume_config(out, resume)
             run_id = resume
+            if set_:  # only the resource caps may change on resume: they change no result
+                from scanfleet.config import apply_overrides, parse_set_options
+
+                extra = parse_set_options(set_)
+                if any(not k.startswith("limits.") for k in extra):
+                    raise ScanfleetError("--resume keeps the run's config; only --set limits.*=... may be given with it")
+                cfg = apply_overrides(cfg, extra)
         else:
             cfg = build_run_config(scene, robots, preset, seed, set_, config, trajectory)
         result = _run(cfg, out, run_id, bool(resume), no_prefect)

@@ -666,6 +666,19 @@ class PruneConfig:
 
 
 @dataclass(frozen=True)
+class LimitsConfig:
+    """Resource caps: stop with a ResourceLimitError instead of being killed for memory (0 = no cap)."""
+
+    max_map_mb: float = 0.0
+    """TSDF map memory in MB (2^20 B): hash capacity x scanfleet.limits.tsdf_block_bytes, growth peak included."""
+    max_rss_mb: float = 0.0
+    """This process's resident memory in MB, checked after every stage."""
+
+    def validate(self) -> None:
+        _require(self.max_map_mb >= 0 and self.max_rss_mb >= 0, "limits.max_map_mb and limits.max_rss_mb must be >= 0 (0: no cap)")
+
+
+@dataclass(frozen=True)
 class MetricsConfig:
     """Geometry metrics between the reconstructed TSDF mesh and the ground truth."""
 
@@ -710,6 +723,7 @@ class RunConfig:
     gaussians: GaussianUpdateConfig = field(default_factory=GaussianUpdateConfig)
     uncertainty: UncertaintyConfig = field(default_factory=UncertaintyConfig)
     prune: PruneConfig = field(default_factory=PruneConfig)
+    limits: LimitsConfig = field(default_factory=LimitsConfig)
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
 
     def validate(self) -> "RunConfig":

@@ -164,6 +164,10 @@ def update_tsdf_stage(ctx: RunContext, iteration: int, ingested: StageOutputs, m
 def _timed(ctx: RunContext, iteration: int, stage: str, fn: Callable[[], StageOutputs]) -> StageOutputs:
     start = time.perf_counter()
     out = fn()
+    if ctx.config.limits.max_rss_mb:
+        from scanfleet.limits import memory_guard
+
+        memory_guard(ctx.config.limits.max_rss_mb, what=f"after iteration {iteration} {stage}")
     ctx.timings.append({"iteration": iteration, "stage": stage, "wall_s": time.perf_counter() - start, "cache_hit": out.cache_hit})
     log.info("iter %d %-12s %s %.2fs", iteration, stage, "cached " if out.cache_hit else "computed", time.perf_counter() - start)
     return out
@@ -178,7 +182,11 @@ def ensure_maps(ctx: RunContext, maps: MapState, iteration: int, key: str) -> No
 def new_maps(ctx: RunContext) -> MapState:
     """Empty maps sized from the capture's bounds (the scene's box, or the recording's extent)."""
     lo, hi = ctx.capture.bounds
-    return MapState(TsdfMap(ctx.config.tsdf), OccupancyGrid.for_bounds(lo, hi, ctx.config.occupancy))
+    return MapState(TsdfMap(ctx.config.tsdf, max_map_bytes=_map_cap(ctx)), OccupancyGrid.for_bounds(lo, hi, ctx.config.occupancy))
+
+
+def _map_cap(ctx: RunContext) -> int | None:
+    return int(ctx.config.limits.max_map_mb * 2**20) or None
 
 
 def _restore_maps(ctx: RunContext, maps: MapState, last_iteration: int) -> None:
@@ -190,7 +198,7 @@ def _restore_maps(ctx: RunContext, maps: MapState, last_iteration: int) -> None:
         if out is None:
             raise StoreError(f"cannot restore the maps: iteration {it} has no completed update_tsdf; resume the run")
         deltas.append(out.table("tsdf_voxels"))
-    maps.tsdf = TsdfMap.from_tables(deltas, ctx.config.tsdf) if deltas else fresh.tsdf
+    maps.tsdf = TsdfMap.from_tables(deltas, ctx.config.tsdf, max_map_bytes=_map_cap(ctx)) if deltas else fresh.tsdf
     if last_iteration >= 0:
         last = ctx.store.outputs(last_iteration, "update_tsdf")
         maps.occupancy = OccupancyGrid.from_table(last.table("occupancy_cells"), ctx.config.occupancy)
