@@ -1,0 +1,278 @@
+"""The bench flow: the smoke sweep on a local Dask cluster of two workers, its tables, and resuming a killed sweep."""
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+
+from scanfleet.errors import ConfigError
+from scanfleet.flows import bench
+from scanfleet.flows.bench import (BENCH_PRESETS, METRIC_COLUMNS, aggregate, bench_flow, run_bench, run_status, sweep_runs,
+                                   variant_overrides)
+from scanfleet.store import RunStore
+
+# the sweep the slow kill test kills: two short runs of the tiny scene (24 views, no 3DGS)
+KILL_SWEEP = dict(scenes=["tiny"], variants=["V1", "V2"], seeds=[0], preset="smoke",
+                  overrides={"capture.view_budget": 24, "gaussians.enabled": False})
+
+
+def _timings(run_dir: Path) -> dict[int, list[dict]]:
+    return {int(p.parent.name[5:]): pq.read_table(p).to_pylist() for p in sorted(run_dir.glob("iter_*/timings.parquet"))}
+
+
+def _stage_rows(rows: list[dict]) -> list[dict]:
+    return [r for r in rows if not r["stage"].startswith("T_")]  # T_task etc. are planning times, not stages
+
+
+def _snapshot(run_dir: Path) -> dict:
+    """What must not change when a sweep leaves a complete run alone: manifest and timing files."""
+    files = [run_dir / "manifest.json", *sorted(run_dir.glob("iter_*/timings.parquet"))]
+    return {str(p): (p.stat().st_mtime_ns, p.read_bytes()) for p in files}
+
+
+# -- no runs ----------------------------------------------------------------------------------------
+
+
+def test_variants_fallback_and_unknown_variant_lists_the_available_ones():
+    assert variant_overrides("V1") == {} and variant_overrides("v2") == {"tasks.use_pitch": True}
+    with pytest.raises(ConfigError, match="available variants: V1, V2"):
+        variant_overrides("V7")
+
+
+def test_sweep_configs_are_validated_up_front_and_distinct():
+    runs = sweep_runs(["studio", "tiny"], ["V1", "V2"], [0], "smoke", overrides={"capture.view_budget": 24})
+    assert [(r.scene, r.variant, r.seed) for r in runs] == [("studio", "V1", 0), ("studio", "V2", 0), ("tiny", "V1", 0),
+                                                            ("tiny", "V2", 0)]
+    assert len({r.run_id for r in runs}) == 4
+    assert all(r.config["capture"]["view_budget"] == 24 and r.config["preset"] == "smoke" for r in runs)
+    assert [r.config["tasks"]["use_pitch"] for r in runs] == [False, True, False, True]
+    with pytest.raises(ConfigError, match="same config"):
+        sweep_runs(["tiny"], ["V1", "v1"], [0], "smoke")
+    with pytest.raises(ConfigError, match="unknown config key"):
+        sweep_runs(["tiny"], ["V1"], [0], "smoke", overrides={"tsdf.voxel": 0.1})
+    with pytest.raises(ConfigError, match="unknown bench preset"):
+        run_bench("nightly", "unused")
+
+
+def test_presets_match_the_issue():
+    smoke, default, paper = BENCH_PRESETS["smoke"], BENCH_PRESETS["default"], BENCH_PRESETS["paper"]
+    assert (smoke.scenes, smoke.variants, smoke.seeds, smoke.preset, smoke.n_workers) == (("studio", "tiny"), ("V1", "V2"),
+                                                                                          (0,), "smoke", 2)
+    assert set(default.scenes) == {"studio", "apartment", "house"} and default.variants is None and len(default.seeds) == 1
+    budgets = {r.scene: r.config["capture"]["view_budget"] for r in sweep_runs(paper.scenes, ["V1"], [0], paper.preset,
+                                                                                 paper.overrides, paper.scene_overrides)}
+    assert sorted(budgets.values()) == [500, 600, 600] and paper.overrides["robots"] == 4 and len(paper.seeds) >= 3
+
+
+def test_aggregate_takes_mean_and_spread_over_seeds_and_markdown_shows_both():
+    rows = [{"scene": "s", "method": "V1", "seed": seed, "run_id": f"r{seed}", "status": "complete", "view_budget": 48,
+             "robots": 2, "capture_source": "planner", "gaussians": True,
+             **{c.key: float(seed + 1) for c in METRIC_COLUMNS}} for seed in (0, 1, 2)]
+    rows.append({**rows[0], "seed": 3, "run_id": "r3", "status": "running", "psnr_db": 100.0})  # unfinished: left out
+    per_run = pd.DataFrame(rows)
+    summary = aggregate(per_run)
+    assert len(summary) == 1 and summary["n_seeds"].iloc[0] == 3
+    assert summary["psnr_db_mean"].iloc[0] == pytest.approx(2.0) and summary["psnr_db_std"].iloc[0] == pytest.approx(1.0)
+    text = bench.summary_markdown("t", {"seeds": [0, 1, 2, 3], "preset": "smoke", "n_workers": 2}, summary, per_run, {}, [],
+                                  {"commit": "abc"})
+    assert "2.00 ± 1.00" in text and "`r3`" in text and "status running" in text
+
+
+def test_a_metric_that_does_not_apply_is_n_a_with_the_reason():
+    rows = [{"scene": "s", "method": "V1", "seed": 0, "run_id": "r0", "status": "complete", "view_budget": 48, "robots": 2,
+             "capture_source": "planner", "gaussians": False, **{c.key: 1.0 for c in METRIC_COLUMNS if c.key != "psnr_db"}}]
+    per_run = pd.DataFrame(rows)
+    text = bench.summary_markdown("t", {"seeds": [0], "preset": "smoke", "n_workers": 2}, aggregate(per_run), per_run, {},
+                                  [], {"commit": "abc"})
+    assert "| n/a |" in text and "PSNR↑ is n/a: 3DGS is off" in text
+
+
+# -- the smoke sweep, started over a store with one run complete and one killed after its first iteration ---------
+
+
+class _Killed(Exception):
+    """Stands in for SIGKILL: raised after a run's manifest records its first iteration."""
+
+
+def _break_after_first_iteration(config: dict, out: Path, run_id: str) -> None:
+    """Run until the first iteration is stored, then stop as a kill would (a half-written stage left behind too)."""
+    original = RunStore.update_manifest
+
+    def update_then_die(self, **changes):
+        manifest = original(self, **changes)
+        if changes.get("iterations_done") == 1:
+            raise _Killed
+        return manifest
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(RunStore, "update_manifest", update_then_die)
+        with pytest.raises(_Killed):
+            bench.run_sweep_entry(config, str(out), run_id)
+    half_written = out / run_id / "iter_0001" / "ingest"
+    half_written.mkdir(parents=True)
+    (half_written / "frames.parquet").write_bytes(b"PAR1 cut short")  # no _done.json: discarded on resume
+
+
+def _assert_resumed_after_first_iteration(run_dir: Path) -> None:
+    """Iteration 0 (stored before the kill) reused whole; every later iteration planned anew by this run."""
+    timings = _timings(run_dir)
+    assert len(timings) >= 2
+    assert all(r["cache_hit"] for r in _stage_rows(timings[0]))
+    for iteration in sorted(timings)[1:]:  # (its ingest may come from the shared cache when another run saw the same views)
+        assert [r["cache_hit"] for r in timings[iteration] if r["stage"] == "generate_tasks"] == [False], iteration
+
+
+@pytest.fixture(scope="module")
+def smoke_sweep(tmp_path_factory):
+    """`run_bench('smoke')` where (tiny, V1) is already complete and (tiny, V2) was killed after its first iteration."""
+    out = tmp_path_factory.mktemp("bench")
+    spec = BENCH_PRESETS["smoke"]
+    runs = {(r.scene, r.variant): r for r in sweep_runs(spec.scenes, spec.variants, spec.seeds, spec.preset)}
+    complete, killed = runs[("tiny", "V1")], runs[("tiny", "V2")]
+    bench.run_sweep_entry(complete.config, str(out), complete.run_id)
+    _break_after_first_iteration(killed.config, out, killed.run_id)
+    assert run_status(out, complete.run_id) == "complete" and run_status(out, killed.run_id) == "running"
+    complete_before = _snapshot(out / complete.run_id)
+    start = time.perf_counter()
+    report = run_bench("smoke", out)
+    return out, report, time.perf_counter() - start, complete_before
+
+
+def test_smoke_sweep_runs_on_two_dask_workers_and_fills_every_column(smoke_sweep):
+    out, report, _, _ = smoke_sweep
+    assert report["sweep"]["n_workers"] == 2 and not report["failed"]
+    assert [(r["scene"], r["variant"], r["status"]) for r in report["runs"]] == [
+        ("studio", "V1", "complete"), ("studio", "V2", "complete"), ("tiny", "V1", "complete"), ("tiny", "V2", "complete")]
+    assert len({r["pid"] for r in report["runs"] if r["action"] != "complete already"}) == 2  # both workers ran runs
+    bench_dir = out / "bench_smoke"
+    summary = pd.read_csv(bench_dir / "summary.csv", keep_default_na=False)
+    assert list(zip(summary.scene, summary.method)) == [("studio", "V1"), ("studio", "V2"), ("tiny", "V1"), ("tiny", "V2")]
+    for column in METRIC_COLUMNS:
+        values = summary[f"{column.key}_mean"].astype(float)
+        assert values.notna().all() and all(math.isfinite(v) for v in values), column.key
+        assert (summary[f"{column.key}_std"] == "n/a").all()  # one seed: no spread
+    assert (summary["recall_mean"].astype(float).between(0, 1)).all() and (summary["T_task_s_mean"].astype(float) > 0).all()
+    markdown = (bench_dir / "summary.md").read_text()
+    table_one = markdown.split("## Table I")[1].split("## Table II")[0]
+    assert table_one.count("| V1 |") == 2 and table_one.count("| V2 |") == 2 and "n/a" not in table_one
+    assert "No row for ACAMS, MS3DSR, V6" in markdown and "Commit " in markdown and "## Notes" not in markdown
+    for name in ("coverage_vs_views.png", "trajectories_studio.png", "trajectories_tiny.png", "runs.csv", "bench.json"):
+        assert (bench_dir / name).stat().st_size > 0, name
+    assert not (bench_dir / "psnr_vs_budget.png").exists()  # one budget per scene: coverage curves only
+
+
+def test_sweep_reruns_only_the_runs_that_had_not_finished(smoke_sweep):
+    out, report, _, complete_before = smoke_sweep
+    actions = {(r["scene"], r["variant"]): r["action"] for r in report["runs"]}
+    assert actions == {("studio", "V1"): "fresh", ("studio", "V2"): "fresh", ("tiny", "V1"): "complete already",
+                       ("tiny", "V2"): "resumed"}
+    ids = {(r["scene"], r["variant"]): r["run_id"] for r in report["runs"]}
+    assert _snapshot(out / ids[("tiny", "V1")]) == complete_before  # the complete run was not touched
+    resumed = json.loads((out / ids[("tiny", "V2")] / "manifest.json").read_text())
+    assert "resumed_at" in resumed and resumed["iterations_done"] >= 2
+    _assert_resumed_after_first_iteration(out / ids[("tiny", "V2")])
+    assert not any("resumed_at" in json.loads((out / ids[k] / "manifest.json").read_text())
+                   for k in (("studio", "V1"), ("studio", "V2")))
+
+
+def test_smoke_sweep_again_reruns_nothing_and_starts_no_cluster(smoke_sweep):
+    out, report, first_s, _ = smoke_sweep
+    before = {r["run_id"]: _snapshot(out / r["run_id"]) for r in report["runs"]}
+    summary_before = Path(report["summary_csv"]).read_text()
+    start = time.perf_counter()
+    again = run_bench("smoke", out)
+    assert {r["action"] for r in again["runs"]} == {"complete already"}
+    assert {r["run_id"]: _snapshot(out / r["run_id"]) for r in again["runs"]} == before
+    assert time.perf_counter() - start < first_s / 2
+    assert Path(again["summary_csv"]).read_text() == summary_before  # the same tables, read back from the store
+
+
+def test_compare_variants_notebook_shows_the_sweeps_summary(smoke_sweep, tmp_path):
+    import nbformat
+    from nbclient import NotebookClient
+
+    notebook = nbformat.read(Path(__file__).resolve().parents[2] / "notebooks" / "02_compare_variants.ipynb", as_version=4)
+    saved = os.environ.get("SCANFLEET_RUNS")
+    os.environ["SCANFLEET_RUNS"] = str(smoke_sweep[0])  # the kernel inherits this process's environment
+    try:
+        NotebookClient(notebook, kernel_name="python3", timeout=120, allow_errors=False,
+                       resources={"metadata": {"path": str(tmp_path)}}).execute()
+    finally:
+        os.environ.pop("SCANFLEET_RUNS") if saved is None else os.environ.update(SCANFLEET_RUNS=saved)
+    text = "\n".join(o.get("text", "") + str(o.get("data", {}).get("text/plain", ""))
+                     for cell in notebook.cells for o in cell.get("outputs", []))
+    assert "4 complete runs" in text and "bench summary bench_smoke" in text and "psnr_db_mean" in text
+
+
+# -- a real kill (slow) -----------------------------------------------------------------------------
+
+
+@pytest.fixture
+def dask_cluster():
+    """An existing local cluster (two workers, one thread each) that reports to this process's Prefect API."""
+    from distributed import LocalCluster
+    from prefect.server.api.server import SubprocessASGIServer
+
+    api_url = os.environ.get("PREFECT_API_URL")
+    if not api_url:
+        server = SubprocessASGIServer()
+        server.start()
+        api_url = server.api_url
+    cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                           env={"PREFECT_API_URL": api_url})
+    yield cluster.scheduler_address
+    cluster.close()
+
+
+KILL_SCRIPT = textwrap.dedent("""
+    import json, sys
+    from scanfleet.flows.bench import bench_flow
+
+    if __name__ == "__main__":
+        sweep = json.loads(sys.argv[1])
+        bench_flow(**sweep, out_dir=sys.argv[2], n_workers=1, name="killed")
+""")
+
+
+@pytest.mark.slow
+def test_sweep_killed_with_sigkill_halfway_and_started_again_reruns_only_the_unfinished(tmp_path, dask_cluster):
+    """The real thing: a sweep process (flow, Dask worker, Prefect server) killed once its first run is complete;
+    started again on an existing cluster (by address)."""
+    sweep = KILL_SWEEP
+    runs = sweep_runs(**sweep)
+    script = tmp_path / "sweep.py"
+    script.write_text(KILL_SCRIPT)
+    process = subprocess.Popen([sys.executable, str(script), json.dumps(sweep), str(tmp_path / "runs")],
+                               start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    out = tmp_path / "runs"
+    deadline = time.monotonic() + 300
+    try:
+        while time.monotonic() < deadline:
+            statuses = [run_status(out, r.run_id) for r in runs]
+            second = RunStore(out, runs[1].run_id)
+            if statuses[0] == "complete" and second.exists() and second.read_manifest().get("iterations_done", 0) >= 1:
+                break
+            assert process.poll() is None, "the sweep ended before it could be killed"
+            time.sleep(0.2)
+        else:
+            pytest.fail("the first run did not complete in time")
+    finally:
+        os.killpg(process.pid, signal.SIGKILL)  # the sweep's own process group: flow, worker, Prefect server
+        process.wait()
+    if run_status(out, runs[1].run_id) == "complete":
+        pytest.skip("the second run finished before the kill landed")
+    first_before = _snapshot(out / runs[0].run_id)
+
+    report = bench_flow(**sweep, out_dir=str(out), dask_address=dask_cluster, name="killed")
+    assert [r["action"] for r in report["runs"]] == ["complete already", "resumed"]
+    assert _snapshot(out / runs[0].run_id) == first_before
+    _assert_resumed_after_first_iteration(out / runs[1].run_id)
