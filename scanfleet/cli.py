@@ -33,13 +33,14 @@ OutOpt = typer.Option(Path("runs"), "--out", help="runs are written to OUT/<run_
 SeedOpt = typer.Option(None, "--seed", help="seed of the scene generator and every random choice")
 SetOpt = typer.Option(None, "--set", help="override a config field: --set section.key=value (repeatable)")
 ConfigOpt = typer.Option(None, "--config", help="a JSON or TOML config file (applied after the preset, before --set)")
+VariantOpt = typer.Option(None, "--variant", help="V1 (frontier swarm) .. V6 (the full method, default); see scanfleet.variants")
 
 
-def build_run_config(scene, robots, preset, seed, set_, config_file, trajectory=None):
+def build_run_config(scene, robots, preset, seed, set_, config_file, trajectory=None, variant=None):
     """The effective run config from the shared CLI options."""
     from scanfleet.config import build_config, parse_set_options
 
-    overrides = {}
+    overrides = {} if variant is None else {"variant": variant}
     if scene is not None:
         overrides["scene"] = scene
     if robots is not None:
@@ -82,6 +83,7 @@ def scenes(export: Optional[str] = typer.Option(None, "--export", help="write th
 @app.command()
 def run(scene: Optional[str] = SceneOpt, robots: Optional[int] = RobotsOpt, preset: str = PresetOpt, out: Path = OutOpt,
         seed: Optional[int] = SeedOpt, set_: Optional[List[str]] = SetOpt, config: Optional[Path] = ConfigOpt,
+        variant: Optional[str] = VariantOpt,
         trajectory: Optional[Path] = typer.Option(None, "--trajectory", help="scripted capture: Parquet/CSV of poses per robot"),
         run_id: Optional[str] = typer.Option(None, "--run-id", help="name of the run folder (default: from the config)"),
         resume: Optional[str] = typer.Option(None, "--resume", help="resume the run with this id from its last completed stage"),
@@ -103,7 +105,7 @@ def run(scene: Optional[str] = SceneOpt, robots: Optional[int] = RobotsOpt, pres
                     raise ScanfleetError("--resume keeps the run's config; only --set limits.*=... may be given with it")
                 cfg = apply_overrides(cfg, extra)
         else:
-            cfg = build_run_config(scene, robots, preset, seed, set_, config, trajectory)
+            cfg = build_run_config(scene, robots, preset, seed, set_, config, trajectory, variant)
         result = _run(cfg, out, run_id, bool(resume), no_prefect)
     except ScanfleetError as exc:
         _fail(exc)

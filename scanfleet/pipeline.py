@@ -357,7 +357,8 @@ def run_reconstruction(config: RunConfig, out_dir: str | Path = "runs", run_id: 
                 if not autonomous:  # a replay plans from where the robots really are
                     robots = _recorded_robots(robots, viewpoints)
                 generated = executor.submit("generate_tasks", generate_tasks_stage, ctx, iteration, fused, maps, planner,
-                                            robots, previous_tours, previous_gen_key).result()
+                                            robots, previous_tours, previous_gen_key, updated,
+                                            segmented if segmenting else None).result()
                 previous_gen_key = generated.key
                 clustered = executor.submit("cluster", cluster_stage, ctx, iteration, generated, fused, maps, planner, robots).result()
                 planned = executor.submit("plan_paths", plan_paths_stage, ctx, iteration, generated, clustered, fused, maps,

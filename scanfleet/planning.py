@@ -97,15 +97,30 @@ def _ensure_frontiers(ctx, planner: PlannerState, iteration: int, key: str) -> N
     planner.frontiers_key = key
 
 
+def _recon_source(ctx) -> str | None:
+    from scanfleet.variants import get_variant
+
+    return get_variant(ctx.config.variant).recon_source
+
+
 def generate_tasks_stage(ctx, iteration: int, fused: StageOutputs, maps, planner: PlannerState, robots: pa.Table,
-                         previous_tours: pa.Table | None, previous_key: str) -> StageOutputs:
-    """Frontiers (incremental), the ESDF and one exploration task per frontier cluster."""
+                         previous_tours: pa.Table | None, previous_key: str, gaussians: StageOutputs | None = None,
+                         segmented: StageOutputs | None = None) -> StageOutputs:
+    """Frontiers (incremental), the ESDF, one exploration task per frontier cluster, and (V3-V6) reconstruction
+    tasks from the surface uncertainty U_gs of H_occ, over the incomplete instances O_rec for the semantic source."""
     from scanfleet.pipeline import _timed, ensure_maps
 
+    source = _recon_source(ctx)
+    if source == "semantic" and segmented is None:
+        source = None  # no segmentation in this run (a replay without the clip backend): exploration only
+    if gaussians is None:
+        source = None
     # the planner reads only the occupancy grid: key on its content, so a TSDF-only change keeps the plans
     inputs = {"occupancy": fused.hashes["occupancy_cells"], "robots": table_hash(robots), "previous": previous_key,
-              "visited": table_hash(previous_tours)}
-    config_json = _planning_config_json(ctx, "frontiers", "esdf", "tasks", "robot", "sensor")
+              "visited": table_hash(previous_tours), "recon_source": str(source),
+              "uncertainty": gaussians.hashes["occupied_voxels"] if source else "",
+              "instances": segmented.hashes["segment_instances"] if source == "semantic" else ""}
+    config_json = _planning_config_json(ctx, "frontiers", "esdf", "tasks", "robot", "sensor", "recon_tasks")
 
     def compute():
         import time
@@ -116,21 +131,44 @@ def generate_tasks_stage(ctx, iteration: int, fused: StageOutputs, maps, planner
         t0 = time.perf_counter()
         if planner.frontiers is not None and previous_tours is not None and previous_tours.num_rows:
             reached = previous_tours.filter(previous_tours["reached"])["task_id"].to_numpy()
-            record_visits(planner.frontiers, reached)
+            record_visits(planner.frontiers, reached[reached < ctx.config.recon_tasks.task_id_base])  # exploration ids
         _ensure_esdf(ctx, maps, planner, iteration, fused.key, robots)
         t1 = time.perf_counter()
         planner.frontiers = update_frontiers(maps.occupancy, planner.frontiers, planning.frontiers, floor_z=ctx.floor_z)
         t2 = time.perf_counter()
         out = generate_tasks(maps.occupancy, planner.frontiers, planner.esdf, planning.tasks, ctx.config.robot, ctx.config.sensor)
         t3 = time.perf_counter()
+        tasks, pois = out.tasks, None
+        if source is not None:
+            from scanfleet.stages.recon_tasks import generate_reconstruction_tasks
+            from scanfleet.stages.segment import point_instance_array
+
+            voxels = gaussians.table("occupied_voxels")
+            S = np.stack([voxels[c].to_numpy() for c in ("x", "y", "z")], axis=1).astype(np.float32)
+            U = voxels["uncertainty"].to_numpy().astype(np.float32)
+            instances = point_instance = None
+            if source == "semantic":
+                instances = segmented.table("segment_instances")
+                point_instance = point_instance_array(segmented.table("segment_instance_points"), len(S)).astype(np.int64)
+                point_instance[point_instance == 0] = -1
+            rec = generate_reconstruction_tasks(source, S, U, instances, point_instance, maps.occupancy, planner.esdf,
+                                                ctx.config.recon_tasks, ctx.config.robot, ctx.config.sensor)
+            pois = rec.pois
+            if rec.tasks.num_rows:
+                tasks = pa.concat_tables([out.tasks, rec.tasks.cast(out.tasks.schema)])
+        t4 = time.perf_counter()
         cells, clusters = frontier_state_tables(planner.frontiers)
-        times = _times([("T_task", -1, t3 - t0), ("esdf", -1, t1 - t0), ("frontiers", -1, t2 - t1), ("viewpoints", -1, t3 - t2)])
-        return {"frontiers": frontiers_table(planner.frontiers), "tasks": out.tasks, "frontier_cells": cells,
-                "frontier_clusters": clusters, "planning_times": times}, None
+        times = _times([("T_task", -1, t4 - t0), ("esdf", -1, t1 - t0), ("frontiers", -1, t2 - t1), ("viewpoints", -1, t3 - t2),
+                        ("reconstruction_tasks", -1, t4 - t3)])
+        tables = {"frontiers": frontiers_table(planner.frontiers), "tasks": tasks, "frontier_cells": cells,
+                  "frontier_clusters": clusters, "planning_times": times}
+        if pois is not None:
+            tables["pois"] = pois
+        return tables, None
 
     out = _timed(ctx, iteration, "generate_tasks", lambda: run_stage(
         ctx.store, iteration, "generate_tasks", config_json,
-        code_version(frontiers_module, tasks_module, esdf_module, compute_esdf), inputs, compute))
+        code_version(frontiers_module, tasks_module, esdf_module, compute_esdf, _recon_module()), inputs, compute))
     if not out.cache_hit:
         planner.frontiers_key = out.key
     return out
@@ -141,8 +179,9 @@ def cluster_stage(ctx, iteration: int, generated: StageOutputs, fused: StageOutp
     """Share the tasks out between the robots (plain K-means, Hungarian matching; reachability from the ESDF)."""
     from scanfleet.pipeline import _timed
 
-    inputs = {"tasks": generated.hashes["tasks"], "robots": table_hash(robots), "occupancy": fused.hashes["occupancy_cells"]}
-    config_json = _planning_config_json(ctx, "cluster", "esdf", "paths", "robot")
+    inputs = {"tasks": generated.hashes["tasks"], "robots": table_hash(robots), "occupancy": fused.hashes["occupancy_cells"],
+              "variant": ctx.config.variant}
+    config_json = _planning_config_json(ctx, "cluster", "esdf", "paths", "robot", "modes", "improved_kmeans")
 
     def compute():
         import time
@@ -157,11 +196,35 @@ def cluster_stage(ctx, iteration: int, generated: StageOutputs, fused: StageOutp
             task_comp = components_at(planner.esdf, np.stack([tasks["x"].to_numpy(), tasks["y"].to_numpy()], axis=1), snap)
             robot_comp = components_at(planner.esdf, states[:, :2], snap)
             reachable = (task_comp[:, None] == robot_comp[None, :]) & (task_comp[:, None] > 0)
-        assignment = cluster_tasks(tasks, states, ctx.config.cluster, reachable).assignment
-        return {"assignment": assignment, "planning_times": _times([("T_colla", -1, time.perf_counter() - t0)])}, None
+        from scanfleet.variants import get_variant
+
+        variant = get_variant(ctx.config.variant)
+        tables = {}
+        if not variant.mode_assignment and variant.clustering == "plain":
+            assignment = cluster_tasks(tasks, states, ctx.config.cluster, reachable).assignment  # the baseline (V1-V4)
+        else:
+            from scanfleet.stages.improved_kmeans import cluster_by_mode
+            from scanfleet.stages.modes import assign_modes
+
+            modes = None
+            if variant.mode_assignment:
+                kind = np.asarray(tasks["kind"].to_pylist()) if tasks.num_rows else np.zeros(0, str)
+                exp, rec = kind == "exploration", kind == "reconstruction"
+                modes = assign_modes(tasks.filter(pa.array(exp)), tasks.filter(pa.array(rec)), states, ctx.config.modes,
+                                     None if reachable is None else reachable[exp],
+                                     None if reachable is None else reachable[rec]).modes
+                tables["modes"] = modes
+            assignment = cluster_by_mode(tasks, modes, states, ctx.config.improved_kmeans, variant.clustering, reachable,
+                                         ctx.config.cluster).assignment
+        tables.update({"assignment": assignment, "planning_times": _times([("T_colla", -1, time.perf_counter() - t0)])})
+        return tables, None
+
+    from scanfleet.stages import improved_kmeans as improved_kmeans_module
+    from scanfleet.stages import modes as modes_module
 
     return _timed(ctx, iteration, "cluster", lambda: run_stage(
-        ctx.store, iteration, "cluster", config_json, code_version(cluster_module, components_at), inputs, compute))
+        ctx.store, iteration, "cluster", config_json,
+        code_version(cluster_module, components_at, improved_kmeans_module, modes_module), inputs, compute))
 
 
 def plan_paths_stage(ctx, iteration: int, generated: StageOutputs, clustered: StageOutputs, fused: StageOutputs, maps,
@@ -171,21 +234,35 @@ def plan_paths_stage(ctx, iteration: int, generated: StageOutputs, clustered: St
 
     inputs = {"tasks": generated.hashes["tasks"], "assignment": clustered.hashes["assignment"], "robots": table_hash(robots),
               "occupancy": fused.hashes["occupancy_cells"]}
-    config_json = _planning_config_json(ctx, "paths", "esdf", "robot")
+    config_json = _planning_config_json(ctx, "paths", "esdf", "robot", "bspline")
 
     def compute():
         states = robot_states(robots)
         _ensure_esdf(ctx, maps, planner, iteration, fused.key, robots)
         clocks = robots["time_s"].to_numpy()
-        plan = plan_paths(planner.esdf, states, generated.table("tasks"), clustered.table("assignment"), ctx.config.paths,
-                          ctx.config.robot, clocks)
+        args = (planner.esdf, states, generated.table("tasks"), clustered.table("assignment"), ctx.config.paths, ctx.config.robot, clocks)
+        if ctx.config.paths.trajectory_backend == "bspline":
+            from scanfleet.stages.bspline import bspline_backend_registered
+
+            with bspline_backend_registered(planner.esdf, ctx.config.bspline):
+                plan = plan_paths(*args)
+        else:
+            plan = plan_paths(*args)
         new_robots = robots_table(plan.robot_states, clocks + plan.duration_s, robots["path_length_m"].to_numpy() + plan.path_length_m)
         times = _times([("T_sr", r, t) for r, t in enumerate(plan.timings["T_sr"])] + [("paths_shared", -1, plan.timings["graph_s"])])
         return {"tours": plan.tours, "trajectories": plan.trajectories, "next_views": plan.next_views, "robots": new_robots,
                 "planning_times": times}, None
 
+    from scanfleet.stages import bspline as bspline_module
+
     return _timed(ctx, iteration, "plan_paths", lambda: run_stage(
-        ctx.store, iteration, "plan_paths", config_json, code_version(paths_module), inputs, compute))
+        ctx.store, iteration, "plan_paths", config_json, code_version(paths_module, bspline_module), inputs, compute))
+
+
+def _recon_module():
+    from scanfleet.stages import recon_tasks
+
+    return recon_tasks
 
 
 def planning_time_rows(iteration: int, outputs: list[StageOutputs]) -> list[dict[str, Any]]:

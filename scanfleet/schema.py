@@ -149,13 +149,13 @@ FRONTIERS = _schema(
 TASKS = _schema(
     [
         _f("task_id", pa.int64(), doc="task id; for exploration tasks the id of the frontier cluster"),
-        _f("kind", pa.string(), doc="'exploration' (reconstruction tasks come later)"),
+        _f("kind", pa.string(), doc="'exploration' or 'reconstruction'"),
         _f("x", pa.float64(), "m", "world", "viewpoint position"),
         _f("y", pa.float64(), "m", "world"),
         _f("z", pa.float64(), "m", "world"),
         _f("yaw", pa.float64(), "rad", "world", "about world z from +x"),
         _f("pitch", pa.float64(), "rad", "world", "positive looks up"),
-        _f("gain", pa.float64(), "cells", doc="frontier cells the viewpoint sees (frustum and ray cast)"),
+        _f("gain", pa.float64(), doc="exploration: frontier cells the viewpoint sees; reconstruction: g(v) = sum sigma_k exp(-0.5 d_vk)"),
         _f("frontier_cluster", pa.int64(), doc="frontier cluster the task observes"),
         _f("n_cells", pa.int32(), "cells", doc="size of that frontier cluster"),
     ],
@@ -397,6 +397,33 @@ PRUNE_LOG = _schema(
     "one ASH-guided pruning pass",
 )
 
+POIS = _schema(
+    [
+        _f("instance_id", pa.int64(), doc="reconstruction instance of the POI; -1 for the surface source (no instances)"),
+        _f("poi_index", pa.int32(), doc="order in which the POI was picked within its instance (0 = most uncertain)"),
+        _f("x", pa.float64(), "m", "world", "POI position (a downsampled surface point)"),
+        _f("y", pa.float64(), "m", "world"),
+        _f("z", pa.float64(), "m", "world"),
+        _f("uncertainty", pa.float64(), doc="surface uncertainty sigma of the POI (from U_gs)"),
+        _f("task_id", pa.int64(), doc="reconstruction task made from the POI's best viewpoint; -1 when none"),
+        _f("gain", pa.float64(), doc="g(v) of that viewpoint (sum of sigma_k exp(-0.5 d_vk)); 0 when none"),
+        _f("n_candidates", pa.int32(), doc="candidate viewpoints of the POI in reachable free space"),
+    ],
+    "points of interest of the reconstruction tasks, one row per POI",
+)
+
+MODES = _schema(
+    [
+        _f("robot", pa.int32(), doc="robot index, 0-based"),
+        _f("mode", pa.string(), doc="'exploration' or 'reconstruction'"),
+        _f("n_exp_local", pa.int32(), "tasks", doc="exploration tasks within d_local of the robot"),
+        _f("n_rec_local", pa.int32(), "tasks", doc="reconstruction tasks within d_local of the robot"),
+        _f("score", pa.int32(), "tasks", doc="n_exp_local - n_rec_local"),
+        _f("rank", pa.int32(), doc="position in the ranking, 0 = first to explore"),
+    ],
+    "mode of each robot for this iteration, with the counts that decided it",
+)
+
 ARTIFACTS: dict[str, pa.Schema] = {
     "frames": FRAMES,
     "viewpoints": VIEWPOINTS,
@@ -425,6 +452,8 @@ ARTIFACTS: dict[str, pa.Schema] = {
     "occupied_voxels": OCCUPIED_VOXELS,
     "training_log": TRAINING_LOG,
     "prune_log": PRUNE_LOG,
+    "pois": POIS,
+    "modes": MODES,
 }
 
 

@@ -34,7 +34,7 @@ import numpy as np
 import pyarrow as pa
 
 from scanfleet.errors import ConfigError
-from scanfleet.stages.method_config import MethodConfig
+from scanfleet.config import MethodConfig
 
 log = logging.getLogger(__name__)
 

@@ -6,7 +6,7 @@ import pytest
 
 from scanfleet.config import EsdfConfig, OccupancyConfig, PlanningConfig, RobotConfig, RunConfig, SensorConfig
 from scanfleet.errors import ConfigError
-from scanfleet.stages.method_config import MethodConfig
+from scanfleet.config import MethodConfig
 from scanfleet.stages.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 from scanfleet.stages.paths import TRAJECTORY_BACKENDS
 from scanfleet.variants import (

@@ -46,7 +46,7 @@ from scipy.optimize import minimize
 
 from scanfleet.config import PathConfig
 from scanfleet.stages.esdf import Esdf
-from scanfleet.stages.method_config import BsplineConfig
+from scanfleet.config import BsplineConfig
 from scanfleet.stages.paths import TRAJECTORY_BACKENDS, Leg, SampledTrajectory, polyline_backend, polyline_length
 from scanfleet.stages.robots import RobotModel
 
@@ -533,7 +533,7 @@ def bspline_backend(start: np.ndarray, legs: list[Leg], model: RobotModel, cfg: 
         return polyline_backend(start, legs, model, cfg)
     trajectory, report = bspline_trajectory(start, legs, model, cfg, esdf, bspline_cfg)
     if report.fallbacks:
-        log.debug("bspline: %d of %d legs fell back to the polyline", report.fallbacks, len(report.legs))
+        log.debug("bspline: %d of %d legs fell back to the polyline", report.fallbacks, len(legs))
     return trajectory
 
 

@@ -48,7 +48,7 @@ from scanfleet.config import ClusterConfig
 from scanfleet.errors import InputError
 from scanfleet.schema import empty_table, make_table
 from scanfleet.stages.cluster import ClusterOutput, kmeans, match_clusters_to_robots
-from scanfleet.stages.method_config import ImprovedKMeansConfig
+from scanfleet.config import ImprovedKMeansConfig
 from scanfleet.stages.modes import EXPLORATION, RECONSTRUCTION
 
 log = logging.getLogger(__name__)

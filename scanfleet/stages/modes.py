@@ -28,30 +28,16 @@ from typing import NamedTuple
 import numpy as np
 import pyarrow as pa
 
+from scanfleet.schema import MODES
+
 from scanfleet.errors import InputError
-from scanfleet.stages.method_config import ModeConfig
+from scanfleet.config import ModeConfig
 
 log = logging.getLogger(__name__)
 
 EXPLORATION, RECONSTRUCTION = "exploration", "reconstruction"
 
 
-def _f(name: str, dtype: pa.DataType, unit: str = "", doc: str = "") -> pa.Field:
-    meta = {k: v for k, v in (("unit", unit), ("doc", doc)) if v}
-    return pa.field(name, dtype, nullable=False, metadata=meta or None)
-
-
-MODES = pa.schema(
-    [
-        _f("robot", pa.int32(), doc="robot index, 0-based"),
-        _f("mode", pa.string(), doc="'exploration' or 'reconstruction'"),
-        _f("n_exp_local", pa.int32(), "tasks", "exploration tasks within d_local of the robot"),
-        _f("n_rec_local", pa.int32(), "tasks", "reconstruction tasks within d_local of the robot"),
-        _f("score", pa.int32(), "tasks", "n_exp_local - n_rec_local"),
-        _f("rank", pa.int32(), doc="position in the ranking, 0 = first to explore"),
-    ],
-    metadata={"doc": "mode of each robot for this iteration, with the counts that decided it", "schema_version": "1"},
-)
 
 
 class ModeOutput(NamedTuple):

@@ -45,34 +45,15 @@ from scipy.spatial import cKDTree
 
 from scanfleet.config import RobotConfig, SensorConfig
 from scanfleet.errors import InputError
-from scanfleet.schema import empty_table, make_table
+from scanfleet.schema import POIS, empty_table, make_table
 from scanfleet.stages.esdf import Esdf
-from scanfleet.stages.method_config import ReconTaskConfig
+from scanfleet.config import ReconTaskConfig
 from scanfleet.stages.occupancy import OccupancyGrid
 from scanfleet.stages.tasks import occluded
 
 log = logging.getLogger(__name__)
 
 
-def _f(name: str, dtype: pa.DataType, unit: str = "", frame: str = "", doc: str = "") -> pa.Field:
-    meta = {k: v for k, v in (("unit", unit), ("frame", frame), ("doc", doc)) if v}
-    return pa.field(name, dtype, nullable=False, metadata=meta or None)
-
-
-POIS = pa.schema(
-    [
-        _f("instance_id", pa.int64(), doc="reconstruction instance of the POI; -1 for the surface source (no instances)"),
-        _f("poi_index", pa.int32(), doc="order in which the POI was picked within its instance (0 = most uncertain)"),
-        _f("x", pa.float64(), "m", "world", "POI position (a downsampled surface point)"),
-        _f("y", pa.float64(), "m", "world"),
-        _f("z", pa.float64(), "m", "world"),
-        _f("uncertainty", pa.float64(), doc="surface uncertainty sigma of the POI (from U_gs)"),
-        _f("task_id", pa.int64(), doc="reconstruction task made from the POI's best viewpoint; -1 when none"),
-        _f("gain", pa.float64(), doc="g(v) of that viewpoint (sum of sigma_k exp(-0.5 d_vk)); 0 when none"),
-        _f("n_candidates", pa.int32(), doc="candidate viewpoints of the POI in reachable free space"),
-    ],
-    metadata={"doc": "points of interest of the reconstruction tasks, one row per POI", "schema_version": "1"},
-)
 
 
 class ReconTaskOutput(NamedTuple):

@@ -13,7 +13,7 @@ from scanfleet.stages.bspline import (
     optimise_leg,
 )
 from scanfleet.stages.esdf import compute_esdf
-from scanfleet.stages.method_config import BsplineConfig
+from scanfleet.config import BsplineConfig
 from scanfleet.stages.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 from scanfleet.stages.paths import TRAJECTORY_BACKENDS, Leg, SampledTrajectory, plan_paths, polyline_backend
 from scanfleet.stages.robots import RobotModel
@@ -215,3 +215,22 @@ def test_one_spline_passes_through_several_tasks_without_stopping():
     # a view at each task
     for tgt in targets:
         assert np.any(np.all(np.isclose(traj.states[traj.is_view][:, 3:], tgt[3:]), axis=1))
+
+
+def test_backend_reports_polyline_fallbacks_without_crashing(caplog):
+    """A leg the optimiser cannot clear falls back to the polyline and is logged (this path once crashed)."""
+    import logging
+
+    import scanfleet.stages.bspline as bs
+
+    class Report:  # what bspline_trajectory returns when a leg fell back
+        fallbacks = 1
+
+    original = bs.bspline_trajectory
+    bs.bspline_trajectory = lambda *args, **kwargs: ("trajectory", Report())
+    try:
+        with caplog.at_level(logging.DEBUG, logger="scanfleet.stages.bspline"):
+            assert bs.bspline_backend(None, [1, 2], None, None, esdf=object()) == "trajectory"
+    finally:
+        bs.bspline_trajectory = original
+    assert "1 of 2 legs fell back" in caplog.text

@@ -10,7 +10,7 @@ from scanfleet.stages.cluster import cluster_tasks
 from scanfleet.stages.improved_kmeans import (
     cluster_by_mode, cluster_objective, dong_capacity_kmeans, improved_kmeans, objective_terms, plain_kmeans,
 )
-from scanfleet.stages.method_config import ImprovedKMeansConfig, ModeConfig
+from scanfleet.config import ImprovedKMeansConfig, ModeConfig
 from scanfleet.stages.modes import assign_modes
 
 CFG = ImprovedKMeansConfig()

@@ -5,7 +5,7 @@ import pytest
 
 from scanfleet.errors import ConfigError, InputError
 from scanfleet.schema import make_table
-from scanfleet.stages.method_config import ModeConfig
+from scanfleet.config import ModeConfig
 from scanfleet.stages.modes import MODES, assign_modes, exploring_robot_count, split_tasks
 
 

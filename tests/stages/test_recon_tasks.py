@@ -8,7 +8,7 @@ from scanfleet.config import EsdfConfig, OccupancyConfig, RobotConfig, SensorCon
 from scanfleet.errors import ConfigError, InputError
 from scanfleet.schema import TASKS
 from scanfleet.stages.esdf import compute_esdf
-from scanfleet.stages.method_config import ReconTaskConfig
+from scanfleet.config import ReconTaskConfig
 from scanfleet.stages.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 from scanfleet.stages.recon_tasks import (
     POIS, best_viewpoints, candidate_viewpoints, downsample_indices, generate_reconstruction_tasks,
