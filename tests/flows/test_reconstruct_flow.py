@@ -94,3 +94,20 @@ def test_changing_the_gaussian_training_recomputes_only_the_gaussian_branch(tmp_
     # S for the segmentation is H_occ, which the 3DGS map's losses fill; the planner reads only the occupancy grid
     assert {r["stage"] for r in rows if r["cache_hit"]} == {"ingest", "update_tsdf", "generate_tasks", "cluster", "plan_paths"}
     assert {r["stage"] for r in rows if not r["cache_hit"]} == {"update_gaussians", "prune", "segment"}
+
+
+def test_full_method_v6_smoke_run_makes_reconstruction_tasks_modes_and_smooth_paths(tmp_path):
+    cfg = build_config("smoke", overrides={"variant": "V6", "capture.view_budget": 60})
+    assert cfg.paths.trajectory_backend == "bspline" and cfg.tasks.use_pitch and cfg.recon_tasks.source == "semantic"
+    summary = run_reconstruction(cfg, tmp_path, progress=False)
+    store_dirs = sorted(summary.run_dir.glob("iter_*"))
+    kinds, modes_seen = set(), set()
+    for it_dir in store_dirs:
+        tasks = pq.read_table(it_dir / "generate_tasks" / "tasks.parquet")
+        kinds |= set(tasks["kind"].to_pylist())
+        if (it_dir / "cluster" / "modes.parquet").is_file():
+            modes_seen |= set(pq.read_table(it_dir / "cluster" / "modes.parquet")["mode"].to_pylist())
+    assert "reconstruction" in kinds and "exploration" in kinds
+    assert modes_seen, "the mode assignment wrote no modes"
+    assert (store_dirs[-1] / "generate_tasks" / "pois.parquet").is_file()
+    assert summary.metrics["views"] <= 60 and summary.metrics["psnr_db"] > 0
