@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import sys
 from pathlib import Path
@@ -228,6 +229,31 @@ def rerun_command(run_id: str = typer.Argument(..., help="the parent run"),
             typer.echo(f"    task {move['task_id']}: robot {move['from']} -> {move['to']}")
         for robot, change in entry.get("tours_changed", {}).items():
             typer.echo(f"    robot {robot} tour: {change['from']} -> {change['to']}")
+
+
+@app.command()
+def bench(preset: str = typer.Option("smoke", "--preset", help="bench preset: smoke (CI) | default (hours) | paper"),
+          out: Path = OutOpt,
+          dask_address: Optional[str] = typer.Option(None, "--dask-address", help="an existing Dask scheduler (default: a local cluster)"),
+          workers: Optional[int] = typer.Option(None, "--workers", help="local Dask workers"),
+          scenes: Optional[List[str]] = typer.Option(None, "--scene", help="narrow the sweep to these scenes (repeatable)"),
+          variants: Optional[List[str]] = typer.Option(None, "--variant", help="narrow the sweep to these variants (repeatable)"),
+          seeds: Optional[List[int]] = typer.Option(None, "--seed", help="seeds (repeatable)"),
+          set_: Optional[List[str]] = SetOpt) -> None:
+    """Run scenes x variants x seeds as one Prefect flow on Dask and write the paper's tables and plots."""
+    _setup_logging(False)
+    try:
+        from scanfleet.config import parse_set_options
+        from scanfleet.flows.bench import run_bench
+
+        report = run_bench(preset, out, dask_address, workers, scenes or None, variants or None, seeds or None,
+                           parse_set_options(set_ or []) or None)
+    except ScanfleetError as exc:
+        _fail(exc)
+    for key in ("summary_md", "summary_csv"):
+        if key in report:
+            typer.echo(f"wrote {report[key]}")
+    typer.echo(json.dumps({k: v for k, v in report.items() if isinstance(v, (int, float, str))}, indent=1))
 
 
 @app.command()
