@@ -56,10 +56,10 @@ FALLBACK_VARIANTS: dict[str, dict[str, Any]] = {
     "V1": {},
     "V2": {"tasks.use_pitch": True},
 }
-"""The variants the loop runs today, used until `scanfleet.variants` exposes `variant_overrides(name)`."""
+"""What the loop ran before it had a `variant` config field: V1 the default planner, V2 with pitch."""
 
 FALLBACK_DESCRIPTIONS: dict[str, str] = {
-    "V1": "FUEL swarm: frontier exploration tasks, plain K-means, pitch 0, polyline paths (the current default planner)",
+    "V1": "FUEL swarm: frontier exploration tasks, plain K-means, pitch 0, polyline paths (the default planner)",
     "V2": "V1 + a camera pitch chosen per exploration viewpoint (tasks.use_pitch)",
 }
 
@@ -68,7 +68,7 @@ COMPARISON_METHODS: tuple[str, ...] = ("ACAMS", "MS3DSR", "V6")
 
 
 def _variants_module():
-    """scanfleet.variants when it exposes the `variant_overrides(name)` interface, else None."""
+    """scanfleet.variants when it exposes its own `variant_overrides(name)`, else None."""
     try:
         import scanfleet.variants as module
     except ImportError:
@@ -76,39 +76,61 @@ def _variants_module():
     return module if callable(getattr(module, "variant_overrides", None)) else None
 
 
+def _loop_runs_variants() -> bool:
+    """Whether RunConfig has the `variant` field, i.e. the loop runs every variant of scanfleet.variants.VARIANTS."""
+    import dataclasses
+
+    from scanfleet.config import RunConfig
+
+    return "variant" in {f.name for f in dataclasses.fields(RunConfig)}
+
+
 def available_variants() -> list[str]:
-    """Names of the variants a sweep can run: scanfleet.variants' when it has `variant_overrides`, else V1, V2."""
+    """Names of the variants a sweep can run: scanfleet.variants' when the loop runs them, else V1 and V2."""
     module = _variants_module()
-    if module is None:
-        return list(FALLBACK_VARIANTS)
-    if callable(getattr(module, "available_variants", None)):
+    if module is not None and callable(getattr(module, "available_variants", None)):
         return list(module.available_variants())
-    return list(getattr(module, "VARIANTS", {}))
+    if module is not None or _loop_runs_variants():
+        from scanfleet.variants import VARIANTS
+
+        return list(VARIANTS)
+    return list(FALLBACK_VARIANTS)
+
+
+def _canonical_variant(name: str) -> str:
+    return str(name).strip().upper()
 
 
 def variant_overrides(name: str) -> dict[str, Any]:
-    """The config overrides of a variant; ConfigError naming the available variants for an unknown name."""
+    """The config overrides that make a run the named variant; ConfigError naming the available ones otherwise.
+
+    With the `variant` config field the overrides set it (the loop dispatches on it) together with
+    the variant's own settings (`scanfleet.config.variant_overrides`); before it, the fallback table.
+    """
+    key = _canonical_variant(name)
+    available = available_variants()
+    if key not in available:
+        raise ConfigError(f"unknown variant {name!r}; available variants: {', '.join(available)}"
+                          + ("" if {"ACAMS", "MS3DSR"} & set(available) else " (ACAMS and MS3DSR are not in the loop yet)"))
     module = _variants_module()
     if module is not None:
-        return dict(module.variant_overrides(name))
-    key = str(name).strip().upper()
-    if key not in FALLBACK_VARIANTS:
-        raise ConfigError(f"unknown variant {name!r}; available variants: {', '.join(FALLBACK_VARIANTS)} "
-                          f"(V3-V6, ACAMS and MS3DSR are not in the loop yet)")
+        return dict(module.variant_overrides(key))
+    if _loop_runs_variants():
+        from scanfleet.config import variant_overrides as config_variant_overrides
+
+        return {"variant": key, **config_variant_overrides(key)}
     return dict(FALLBACK_VARIANTS[key])
 
 
 def variant_description(name: str) -> str:
     """One line saying what a variant is, for the tables."""
-    module = _variants_module()
-    variant = getattr(module, "VARIANTS", {}).get(name) if module is not None else None
-    if variant is not None:
-        return str(getattr(variant, "description", "") or (variant.get("description", "") if isinstance(variant, dict) else ""))
+    if _variants_module() is not None or _loop_runs_variants():
+        from scanfleet.variants import VARIANTS
+
+        variant = VARIANTS.get(name)
+        if variant is not None:
+            return str(getattr(variant, "description", ""))
     return FALLBACK_DESCRIPTIONS.get(name, "")
-
-
-def _canonical_variant(name: str) -> str:
-    return str(name).strip().upper() if _variants_module() is None else str(name).strip()
 
 
 # -- presets ----------------------------------------------------------------------------------------
@@ -538,10 +560,13 @@ def summary_markdown(name: str, sweep: dict[str, Any], summary: pd.DataFrame, pe
             if len(part):
                 lines += [f"### {scene}", "", _metric_table(part, comparison, ("quality", "efficiency"),
                                                             lambda m: "Ours (V6)" if m == "V6" else m), ""]
-    if missing:
-        lines += [f"No row for {', '.join(missing)}: not in this sweep"
-                  + (" (the loop does not run them yet; a sweep lists only available variants: "
-                     f"{', '.join(available_variants())})" if set(missing) - set(available_variants()) else "") + ".", ""]
+    unavailable = [m for m in missing if m not in available_variants()]
+    not_swept = [m for m in missing if m not in unavailable]
+    if unavailable:
+        lines += [f"No row for {', '.join(unavailable)}: not in the loop yet (a sweep runs the available variants: "
+                  f"{', '.join(available_variants())}).", ""]
+    if not_swept:
+        lines += [f"No row for {', '.join(not_swept)}: not in this sweep.", ""]
     notes = []
     for column in METRIC_COLUMNS:
         reason = not_applicable_reason(column.key, per_run)

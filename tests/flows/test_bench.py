@@ -14,6 +14,7 @@ import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 
+from scanfleet.config import build_config
 from scanfleet.errors import ConfigError
 from scanfleet.flows import bench
 from scanfleet.flows.bench import (BENCH_PRESETS, METRIC_COLUMNS, aggregate, bench_flow, run_bench, run_status, sweep_runs,
@@ -42,10 +43,21 @@ def _snapshot(run_dir: Path) -> dict:
 # -- no runs ----------------------------------------------------------------------------------------
 
 
-def test_variants_fallback_and_unknown_variant_lists_the_available_ones():
-    assert variant_overrides("V1") == {} and variant_overrides("v2") == {"tasks.use_pitch": True}
+def test_variant_overrides_make_the_run_that_variant_and_unknown_names_list_the_available_ones():
+    v2 = build_config("smoke", overrides=variant_overrides("v2"))
+    assert v2.tasks.use_pitch and getattr(v2, "variant", "V2") == "V2"
+    assert variant_overrides("V1").get("tasks.use_pitch", False) is False
     with pytest.raises(ConfigError, match="available variants: V1, V2"):
         variant_overrides("V7")
+
+
+def test_fallback_table_when_the_loop_has_no_variant_field(monkeypatch):
+    monkeypatch.setattr(bench, "_loop_runs_variants", lambda: False)
+    monkeypatch.setattr(bench, "_variants_module", lambda: None)
+    assert bench.available_variants() == ["V1", "V2"]
+    assert variant_overrides("V1") == {} and variant_overrides("v2") == {"tasks.use_pitch": True}
+    with pytest.raises(ConfigError, match=r"available variants: V1, V2 \(ACAMS and MS3DSR are not in the loop yet\)"):
+        variant_overrides("V6")
 
 
 def test_sweep_configs_are_validated_up_front_and_distinct():
@@ -85,6 +97,12 @@ def test_aggregate_takes_mean_and_spread_over_seeds_and_markdown_shows_both():
     text = bench.summary_markdown("t", {"seeds": [0, 1, 2, 3], "preset": "smoke", "n_workers": 2}, summary, per_run, {}, [],
                                   {"commit": "abc"})
     assert "2.00 ± 1.00" in text and "`r3`" in text and "status running" in text
+    ours = pd.DataFrame([{**row, "method": "V6", "run_id": f"v6-{row['seed']}"} for row in rows[:3]])
+    both = pd.concat([per_run, ours], ignore_index=True)
+    text = bench.summary_markdown("t", {"seeds": [0, 1, 2, 3], "preset": "smoke", "n_workers": 2}, aggregate(both), both,
+                                  {}, [], {"commit": "abc"})
+    table_two = text.split("## Table II")[1].split("\n## ")[0]
+    assert "| Ours (V6) |" in table_two and "| V1 |" not in table_two and "No row for ACAMS, MS3DSR" in table_two
 
 
 def test_a_metric_that_does_not_apply_is_n_a_with_the_reason():
@@ -164,7 +182,8 @@ def test_smoke_sweep_runs_on_two_dask_workers_and_fills_every_column(smoke_sweep
     markdown = (bench_dir / "summary.md").read_text()
     table_one = markdown.split("## Table I")[1].split("## Table II")[0]
     assert table_one.count("| V1 |") == 2 and table_one.count("| V2 |") == 2 and "n/a" not in table_one
-    assert "No row for ACAMS, MS3DSR, V6" in markdown and "Commit " in markdown and "## Notes" not in markdown
+    assert "No row for ACAMS, MS3DSR: not in the loop yet" in markdown and "No row for V6: not in this sweep" in markdown
+    assert "Commit " in markdown and "## Notes" not in markdown
     for name in ("coverage_vs_views.png", "trajectories_studio.png", "trajectories_tiny.png", "runs.csv", "bench.json"):
         assert (bench_dir / name).stat().st_size > 0, name
     assert not (bench_dir / "psnr_vs_budget.png").exists()  # one budget per scene: coverage curves only
