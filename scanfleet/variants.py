@@ -12,9 +12,9 @@ Each variant fixes (see `VARIANTS`):
   clusters each mode's tasks among its robots; False merges all tasks and robots into one pool;
 - `clustering`: 'plain' (K-means + Hungarian, `scanfleet.stages.cluster`), 'dong' (Dong et al. 2019's
   capacity model) or 'improved' (the paper's improved K-means), see `cluster_by_mode`;
-- `trajectory_backend`: 'bspline' for every variant, since the single-robot planner (ATSP + B-spline, as in
-  FUEL and AIISRFE, whose swarms V1 and V3 are) is not what the ablation varies; 'polyline' stays available
-  by override.
+- `trajectory_backend`: 'polyline' (the smoothed grid path) for V1-V5 and 'bspline' for V6 in this build: on
+  apartment the B-spline V1 covered 0.94 of the free space against 0.998 with the polyline (recall 0.76 against
+  0.86), so the B-spline stays with the full method until it is tuned; `--set paths.trajectory_backend=...` changes it.
 
 `plan_variant_iteration` chains one planning iteration of a variant (ESDF, frontiers, exploration
 tasks, reconstruction tasks, modes, clustering, paths) with the paper's timings T_task, T_colla, T_sr,
@@ -106,21 +106,26 @@ def apply_method_overrides(method: MethodConfig, overrides: dict[str, Any]) -> M
 VARIANTS: dict[str, Variant] = {
     "V1": Variant(
         "V1", "FUEL swarm: exploration tasks only, camera pitch fixed at 0, all tasks in one pool, plain K-means",
-        recon_source=None, mode_assignment=False, clustering="plain", run_overrides={"tasks.use_pitch": False}),
+        recon_source=None, mode_assignment=False, clustering="plain", trajectory_backend="polyline",
+        run_overrides={"tasks.use_pitch": False}),
     "V2": Variant(
         "V2", "V1 + camera pitch chosen per exploration viewpoint",
-        recon_source=None, mode_assignment=False, clustering="plain", run_overrides={"tasks.use_pitch": True}),
+        recon_source=None, mode_assignment=False, clustering="plain", trajectory_backend="polyline",
+        run_overrides={"tasks.use_pitch": True}),
     "V3": Variant(
         "V3", "AIISRFE swarm: exploration + surface-uncertainty reconstruction tasks (no semantics), merged, plain K-means",
-        recon_source="surface", mode_assignment=False, clustering="plain", run_overrides={"tasks.use_pitch": True},
+        recon_source="surface", mode_assignment=False, clustering="plain", trajectory_backend="polyline",
+        run_overrides={"tasks.use_pitch": True},
         method_overrides={"recon_tasks.source": "surface"}),
     "V4": Variant(
         "V4", "exploration + semantic-guided reconstruction tasks (Algorithm 1), merged, plain K-means",
-        recon_source="semantic", mode_assignment=False, clustering="plain", run_overrides={"tasks.use_pitch": True},
+        recon_source="semantic", mode_assignment=False, clustering="plain", trajectory_backend="polyline",
+        run_overrides={"tasks.use_pitch": True},
         method_overrides={"recon_tasks.source": "semantic"}),
     "V5": Variant(
         "V5", "V4 + mode assignment; each mode's tasks clustered with Dong et al. 2019's capacity model (count balance only)",
-        recon_source="semantic", mode_assignment=True, clustering="dong", run_overrides={"tasks.use_pitch": True},
+        recon_source="semantic", mode_assignment=True, clustering="dong", trajectory_backend="polyline",
+        run_overrides={"tasks.use_pitch": True},
         method_overrides={"recon_tasks.source": "semantic", "improved_kmeans.capacity_model": "dong"}),
     "V6": Variant(
         "V6", "the full method: V5 with the improved K-means (count and internal-distance balance) and B-spline trajectories",

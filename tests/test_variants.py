@@ -24,7 +24,8 @@ def test_the_six_variants_and_what_each_composes():
     assert [v.recon_source for v in VARIANTS.values()] == [None, None, "surface", "semantic", "semantic", "semantic"]
     assert [v.mode_assignment for v in VARIANTS.values()] == [False, False, False, False, True, True]
     assert [v.clustering for v in VARIANTS.values()] == ["plain", "plain", "plain", "plain", "dong", "improved"]
-    assert {v.trajectory_backend for v in VARIANTS.values()} == {"bspline"}
+    # the B-spline goes with the full method; V1-V5 keep the smoothed grid path (measured better on apartment)
+    assert {n: v.trajectory_backend for n, v in VARIANTS.items()} == {**{f"V{i}": "polyline" for i in range(1, 6)}, "V6": "bspline"}
     assert all(v.description and v.name == k for k, v in VARIANTS.items())
     assert not {"ACAMS", "MS3DSR"} & set(VARIANTS)
 
@@ -33,7 +34,7 @@ def test_overrides_apply_to_the_run_config_and_the_method_sections():
     for variant in VARIANTS.values():
         config = variant.apply(RunConfig())
         assert config.tasks.use_pitch == variant.run_overrides["tasks.use_pitch"]
-        assert config.paths.trajectory_backend == "bspline"
+        assert config.paths.trajectory_backend == variant.trajectory_backend
         method = variant.method_config()
         if variant.recon_source is not None:
             assert method.recon_tasks.source == variant.recon_source
