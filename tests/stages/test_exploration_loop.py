@@ -14,6 +14,7 @@ from scipy import ndimage
 
 from scanfleet.config import OccupancyConfig, RobotConfig, SensorConfig
 from scanfleet.frames import Frame
+from scanfleet.metrics import FreeSpaceOracle, reachable_free_space
 from scanfleet.geometry import viewpoint_to_pose
 from scanfleet.stages.occupancy import OccupancyGrid, update_occupancy
 from scanfleet.stages.paths import plan_iteration
@@ -31,34 +32,6 @@ VIEW_BUDGET = 600
 SPIN_VIEWS = 1  # one view per robot at its start, so that the planner, not a spin, does the exploring
 
 
-class GroundTruth:
-    """Point queries on the scene's free space, from a fine grid (0.05 m) built once."""
-
-    def __init__(self, scene, voxel: float = 0.05):
-        self.origin, shape = scene.grid_for(voxel, margin=0.1)
-        self.voxel = voxel
-        self.free = scene.free_space_mask(self.origin, voxel, shape)
-
-    def is_free(self, points: np.ndarray) -> np.ndarray:
-        cells = np.floor((np.asarray(points) - self.origin) / self.voxel).astype(int)
-        ok = np.all((cells >= 0) & (cells < np.array(self.free.shape)), axis=1)
-        out = np.zeros(len(cells), bool)
-        out[ok] = self.free[tuple(cells[ok].T)]
-        return out
-
-
-def reachable_free_space(scene, grid: OccupancyGrid, starts: np.ndarray, robot: RobotConfig) -> np.ndarray:
-    """(nx, ny, nz) bool: ground-truth free cells in the camera band, connected to a start (see module doc)."""
-    free = scene.free_space_mask(grid.origin, grid.resolution, grid.shape)
-    z = grid.origin[2] + (np.arange(grid.shape[2]) + 0.5) * grid.resolution - scene.floor_z
-    band = np.abs(z - robot.camera_height) <= 0.5
-    labels, _ = ndimage.label(free & band[None, None, :])
-    seeds = grid.world_to_cell(starts[:, :3])
-    ids = [labels[tuple(c)] for c in seeds if labels[tuple(c)] > 0]
-    assert ids, "the start poses are not in the camera band's free space"
-    return np.isin(labels, ids)
-
-
 def run_exploration(scene_name: str, n_robots: int, sensor: SensorConfig, budget: int = VIEW_BUDGET):
     """Explore a scene; returns the history of (views, coverage), all views (N, 5), timings, the fleet and the ground truth."""
     scene = scenes.load_scene(scene_name)
@@ -67,10 +40,11 @@ def run_exploration(scene_name: str, n_robots: int, sensor: SensorConfig, budget
     robot = RobotConfig()
     planning = PlanningConfig(esdf=EsdfConfig(floor_z=scene.floor_z))
     grid = OccupancyGrid.for_bounds(scene.bounds[0], scene.bounds[1], OccupancyConfig())
-    gt = GroundTruth(scene)
+    gt = FreeSpaceOracle(scene)
     starts = start_viewpoints(scene.start_poses(n_robots), robot, scene.floor_z)
     validate_start_poses(starts, scene.bounds[0], scene.bounds[1], robot, gt.is_free, floor_z=scene.floor_z)
-    target = reachable_free_space(scene, grid, starts, robot)
+    target = reachable_free_space(scene, grid, starts, robot.camera_height)
+    assert target.any(), "the start poses are not in the camera band's free space"
     fleet = FleetState(starts)
 
     def capture(viewpoints, robots, times_ns):
