@@ -22,8 +22,8 @@ Crashes found: the regression tests below pin each one with its minimal input (t
 trajectory.py are fixed). One that cannot be fixed at once goes into KNOWN_CRASHES (exception type and
 where it escapes scanfleet), so that the fuzz targets skip it and keep looking for new ones, plus a
 strict xfail regression test; once fixed, the test XPASSes and fails: drop the marker and the entry.
-Still open: a ROS2 sqlite3 bag truncated inside its last page reads as complete (bags.py; see
-test_sqlite_bag_truncated_in_its_last_page_is_noticed).
+A ROS2 sqlite3 bag truncated inside its last page used to read as complete; bags.py now compares the file
+with its header's page count and salvages (test_sqlite_bag_truncated_in_its_last_page_is_noticed).
 """
 
 from __future__ import annotations
@@ -873,8 +873,6 @@ def test_every_truncation_point_gives_a_prefix_or_input_error(intact_bags, fmt):
         check_damaged_bag(intact_bags[fmt], [("truncate", float(fraction))])
 
 
-@pytest.mark.xfail(strict=True, reason="silent: sqlite3 reads a bag truncated inside its last page as complete, the missing "
-                   "bytes as zeros; no fault is reported (bags.py, _BagStream.__init__ trusts AnyReader)")
 def test_sqlite_bag_truncated_in_its_last_page_is_noticed(intact_bags):
     original, reference = intact_bags["ros2-sqlite3"]
     with tempfile.TemporaryDirectory(prefix="scanfleet-fuzz-") as tmp:

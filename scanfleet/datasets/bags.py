@@ -310,6 +310,28 @@ class _ScanError(Exception):
     """The file is not a bag of the expected kind at all."""
 
 
+def _truncated_sqlite(path: Path) -> str | None:
+    """A reason when a ROS2 bag's sqlite3 file is shorter than its header's page size x page count, else None."""
+    files = [path] if path.suffix == ".db3" else sorted(path.glob("*.db3")) if path.is_dir() else []
+    for db in files:
+        try:
+            with db.open("rb") as f:
+                header = f.read(100)
+        except OSError:
+            continue
+        if len(header) < 100 or not header.startswith(b"SQLite format 3\x00"):
+            continue
+        page_size = int.from_bytes(header[16:18], "big") or 65536
+        if page_size == 1:
+            page_size = 65536
+        pages = int.from_bytes(header[28:32], "big")
+        expected = page_size * pages
+        actual = db.stat().st_size
+        if pages and actual < expected:
+            return f"{db.name} is {actual} bytes but its header says {expected} (truncated)"
+    return None
+
+
 class _BagStream:
     """One open bag: its topics, a typestore, and raw messages of chosen topics in time order."""
 
@@ -329,6 +351,12 @@ class _BagStream:
             reader.open()
         except Exception as err:  # AnyReaderError, ReaderError, sqlite/yaml/struct errors of damaged files
             self.salvage_reason = f"{type(err).__name__}: {err}"
+            self._open_salvage()
+            return
+        short = _truncated_sqlite(path)
+        if short:  # sqlite reads a file cut inside its last page as complete, the missing bytes as zeros
+            reader.close()
+            self.salvage_reason = short
             self._open_salvage()
             return
         self._reader = reader
