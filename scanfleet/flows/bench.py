@@ -621,6 +621,10 @@ def _method_colours(methods: list[str]) -> dict[str, Any]:
     return {m: cmap(i % 10) for i, m in enumerate(methods)}
 
 
+LINE_STYLES = ("-", "--", "-.", ":")
+"""Cycled per method, so that methods with identical curves (say V5 and V6 on one scene) stay visible."""
+
+
 def write_plots(out_dir: str | Path, bench_dir: Path, per_run: pd.DataFrame) -> list[Path]:
     """Coverage against views per method, PSNR against budget (several budgets only), trajectories per scene."""
     import matplotlib
@@ -647,7 +651,9 @@ def plot_coverage_vs_views(out_dir: str | Path, path: Path, complete: pd.DataFra
     from scanfleet.inspect import Run
 
     scenes = list(dict.fromkeys(complete["scene"]))
-    colours = _method_colours(list(dict.fromkeys(complete["method"])))
+    methods = list(dict.fromkeys(complete["method"]))
+    colours = _method_colours(methods)
+    styles = {m: LINE_STYLES[i % len(LINE_STYLES)] for i, m in enumerate(methods)}
     fig, axes = plt.subplots(1, len(scenes), figsize=(4.8 * len(scenes), 3.8), squeeze=False)
     drawn = False
     for ax, scene in zip(axes[0], scenes):
@@ -660,7 +666,7 @@ def plot_coverage_vs_views(out_dir: str | Path, path: Path, complete: pd.DataFra
             label = row["method"] if row["method"] not in labelled else None
             labelled.add(row["method"])
             ax.plot(curve["views"], curve["coverage"], marker="o", markersize=3, color=colours[row["method"]], label=label,
-                    alpha=0.9 if complete["seed"].nunique() == 1 else 0.6)
+                    linestyle=styles[row["method"]], alpha=0.9 if complete["seed"].nunique() == 1 else 0.6)
             drawn = True
         ax.set_title(scene)
         ax.set_xlabel("views taken (all robots)")
