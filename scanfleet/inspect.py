@@ -489,3 +489,89 @@ def config_differences(runs: Iterable[Run]) -> pd.DataFrame:
     differing = [k for k in keys if len({json.dumps(values.get(k), default=str) for values in flat.values()}) > 1]
     return pd.DataFrame([{k: values.get(k) for k in differing} for values in flat.values()],
                         index=pd.Index(list(flat), name="run_id"), columns=differing)
+
+
+# -- recorded against planned paths ---------------------------------------------------------------
+
+
+def bag_trajectories(paths: str | Path | Iterable[str | Path], robots_from_namespaces: bool = True, config=None) -> pd.DataFrame:
+    """The camera trajectory each robot recorded in bags, from odometry (no image decoded): robot, time_ns, x, y, z, yaw, pitch."""
+    import numpy as np
+
+    from scanfleet.datasets.bags import BagFrameSource
+    from scanfleet.geometry import pose_to_viewpoint
+
+    paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
+    source = BagFrameSource(paths, config, robots_from_namespaces=robots_from_namespaces)
+    parts = []
+    for robot, (times, poses) in source.camera_tracks().items():
+        views = np.array([pose_to_viewpoint(p) for p in poses]).reshape(-1, 5)
+        parts.append(pd.DataFrame({"robot": robot, "time_ns": times.astype("int64"), "x": views[:, 0], "y": views[:, 1],
+                                   "z": views[:, 2], "yaw": views[:, 3], "pitch": views[:, 4]}))
+    return pd.concat(parts, ignore_index=True).sort_values(["robot", "time_ns"], ignore_index=True)
+
+
+def _distance_to_polyline(points, line):
+    """Distance of each 2D point to the nearest point of a polyline (N x 2, M x 2)."""
+    import numpy as np
+
+    if len(line) == 1:
+        return np.linalg.norm(points - line[0], axis=1)
+    a, b = line[:-1], line[1:]
+    ab = b - a
+    t = np.clip(((points[:, None, :] - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
+    nearest = a + t[..., None] * ab
+    return np.linalg.norm(points[:, None, :] - nearest, axis=-1).min(axis=1)
+
+
+def planned_vs_recorded(run: Run, recorded: pd.DataFrame) -> pd.DataFrame:
+    """Recorded positions beside the run's planned trajectory of the iteration before (same robot clock).
+
+    A plan of iteration k starts at the robot's last frame up to k and is followed until its last frame of
+    iteration k+1; each recorded pose in that window gets the planned position at the same time (error_m)
+    and its distance to the planned path (path_error_m).
+    """
+    import numpy as np
+
+    columns = ["iteration", "robot", "time_ns", "x", "y", "planned_x", "planned_y", "error_m", "path_error_m"]
+    if "trajectories" not in run.views():
+        return pd.DataFrame(columns=columns)
+    frames = run.sql("SELECT iteration, robot, time_ns FROM frames")
+    plans = run.sql("SELECT iteration, robot, t_s, x, y FROM trajectories ORDER BY iteration, robot, t_s")
+    rows = []
+    for (k, robot), plan in plans.groupby(["iteration", "robot"]):
+        own = frames[frames.robot == robot]
+        seen, upto_next = own[own.iteration <= k], own[own.iteration <= k + 1]
+        if seen.empty or len(plan) == 0:
+            continue
+        start, follow_end = int(seen.time_ns.max()), int(upto_next.time_ns.max())
+        end = min(follow_end, start + int(round(float(plan.t_s.max()) * 1e9)))
+        mine = recorded[(recorded.robot == robot) & (recorded.time_ns > start) & (recorded.time_ns <= end)]
+        if mine.empty:
+            continue
+        t = (mine.time_ns.to_numpy() - start) * 1e-9
+        px, py = np.interp(t, plan.t_s, plan.x), np.interp(t, plan.t_s, plan.y)
+        xy = mine[["x", "y"]].to_numpy()
+        rows.append(pd.DataFrame({"iteration": k, "robot": robot, "time_ns": mine.time_ns.to_numpy(), "x": xy[:, 0],
+                                  "y": xy[:, 1], "planned_x": px, "planned_y": py,
+                                  "error_m": np.hypot(xy[:, 0] - px, xy[:, 1] - py),
+                                  "path_error_m": _distance_to_polyline(xy, plan[["x", "y"]].to_numpy())}))
+    return pd.concat(rows, ignore_index=True) if rows else pd.DataFrame(columns=columns)
+
+
+def error_statistics(errors: pd.DataFrame, columns: Iterable[str] = ("error_m",), by: str | None = "robot") -> pd.DataFrame:
+    """count, mean, median, p95 and max of error columns in centimetres, per `by` value and over all."""
+    def stats(frame: pd.DataFrame) -> dict[str, float]:
+        out: dict[str, float] = {"count": float(len(frame))}
+        for column in columns:
+            values = frame[column].astype(float) * 100.0
+            out.update({f"{column[:-2]}_mean_cm": values.mean(), f"{column[:-2]}_median_cm": values.median(),
+                        f"{column[:-2]}_p95_cm": values.quantile(0.95), f"{column[:-2]}_max_cm": values.max()})
+        return out
+
+    rows = {"all": stats(errors)}
+    if by is not None and not errors.empty:
+        rows = {f"{by} {key}": stats(group) for key, group in errors.groupby(by)} | rows
+    table = pd.DataFrame.from_dict(rows, orient="index")
+    table["count"] = table["count"].astype(int)
+    return table

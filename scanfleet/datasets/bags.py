@@ -856,6 +856,18 @@ class BagFrameSource:
         """All frames as a list (reads the whole bag)."""
         return list(self)
 
+    def camera_tracks(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """Per robot the recorded camera trajectory from odometry alone (no image decoded): times (ns), world <- camera poses."""
+        tracks = {}
+        for rs in self._streams:
+            stream = _BagStream(rs.path, self.config.default_typestore)
+            try:
+                track, _ = self._read_odometry_and_info(stream, rs)
+            finally:
+                stream.close()
+            tracks[rs.robot] = (track.times, rs.start @ track.poses @ rs.t265_to_camera)
+        return tracks
+
     def grouped(self, iteration_seconds: float | None = None, frames_per_iteration: int | None = None) -> Iterator[list[Frame]]:
         """Frames grouped into iterations in time order (see group_frames)."""
         return group_frames(self, iteration_seconds=iteration_seconds, frames_per_iteration=frames_per_iteration)

@@ -114,3 +114,44 @@ def test_compare_variants_notebook(smoke_runs, tmp_path):
     text = _text(executed)
     assert "2 complete runs" in text and "tsdf.voxel_size" in text
     assert _images(executed) >= 3  # metrics, time per stage, curves
+
+
+def _metric_rows(notebook: nbformat.NotebookNode) -> str:
+    return next(str(o["data"]["text/plain"]) for cell in notebook.cells for o in cell.get("outputs", [])
+                if "replay - direct" in str(o.get("data", {}).get("text/plain", "")))
+
+
+def test_replay_bag_notebook_records_a_run_and_compares_paths(smoke_runs, tmp_path):
+    out, planned = smoke_runs[0], smoke_runs[1]
+    env = {"SCANFLEET_RUN": str(out / planned), "SCANFLEET_REPLAY_OUT": str(tmp_path / "replays")}
+    executed = _execute(NOTEBOOKS / "03_replay_bag.ipynb", env, tmp_path)
+    text = _text(executed)
+    views = Run(out, planned).manifest["views_done"]
+    assert f"recorded {views} frames of robots [0, 1]" in text and f"frames replayed: {views} of {views}" in text
+    for name in ("direct run", "replay"):  # a bag round trip moves no pose
+        found = re.search(rf"{name}: stored frame positions against the bag: (\d+) of (\d+) frames matched, max ([\d.]+) cm", text)
+        assert found and found[1] == found[2] == str(views) and float(found[3]) < 0.01
+    assert re.search(r"planned \(direct run\) vs recorded: [1-9]\d* recorded poses after a plan", text)
+    assert re.search(r"planned \(replay\) vs recorded: \d+ recorded poses", text) and "path_error_max_cm" in text
+    assert "accuracy_cm" in _metric_rows(executed)
+    assert _images(executed) >= 2  # top-down paths, errors over time
+    # the simulated robots drove their plans: every recorded pose after a plan lies on it
+    from scanfleet.inspect import bag_trajectories, planned_vs_recorded
+
+    bag = next((tmp_path / "replays" / "bags").glob("*.bag"))
+    errors = planned_vs_recorded(Run(out, planned), bag_trajectories(bag))
+    assert len(errors) and errors.path_error_m.max() < 1e-6 and errors.error_m.max() < 0.05
+
+
+def test_replay_bag_notebook_on_a_bag_alone(smoke_runs, tmp_path):
+    """A ROS2 bag given by path, with no direct run and no ground truth: the replay alone."""
+    from scanfleet.datasets.bag_writer import write_bag
+    from scanfleet.frames import table_to_frames
+
+    run = Run(smoke_runs[0], smoke_runs[1])
+    frames = [f for it in run.iterations() for f in table_to_frames(run.table("frames", it))]
+    bag = write_bag(frames, tmp_path / "tb", "ros2-mcap", odometry_rate_hz=20)
+    env = {"SCANFLEET_BAG": str(bag), "SCANFLEET_REPLAY_OUT": str(tmp_path / "replays"), "SCANFLEET_FRAMES_PER_ITERATION": "8"}
+    text = _text(_execute(NOTEBOOKS / "03_replay_bag.ipynb", env, tmp_path))
+    assert "direct run: none" in text and f"replay: stored frame positions against the bag: {len(frames)} of {len(frames)}" in text
+    assert "planned (direct run)" not in text and "planned (replay) vs recorded" in text
