@@ -35,6 +35,8 @@ SeedOpt = typer.Option(None, "--seed", help="seed of the scene generator and eve
 SetOpt = typer.Option(None, "--set", help="override a config field: --set section.key=value (repeatable)")
 ConfigOpt = typer.Option(None, "--config", help="a JSON or TOML config file (applied after the preset, before --set)")
 VariantOpt = typer.Option(None, "--variant", help="V1 (frontier swarm) .. V6 (the full method, default); see scanfleet.variants")
+ViewerOpt = typer.Option(None, "--viewer", help="live view of each iteration: rerun (needs the extra: pip install 'scanfleet[viewer]')")
+ViewerSaveOpt = typer.Option(None, "--viewer-save", help="write the viewer's recording to this .rrd file instead of spawning the viewer")
 
 
 def build_run_config(scene, robots, preset, seed, set_, config_file, trajectory=None, variant=None):
@@ -89,6 +91,7 @@ def run(scene: Optional[str] = SceneOpt, robots: Optional[int] = RobotsOpt, pres
         run_id: Optional[str] = typer.Option(None, "--run-id", help="name of the run folder (default: from the config)"),
         resume: Optional[str] = typer.Option(None, "--resume", help="resume the run with this id from its last completed stage"),
         no_prefect: bool = typer.Option(False, "--no-prefect", help="run the stages inline, without a Prefect flow"),
+        viewer: Optional[str] = ViewerOpt, viewer_save: Optional[Path] = ViewerSaveOpt,
         verbose: bool = typer.Option(False, "--verbose", "-v")) -> None:
     """Run the reconstruction flow on a scene and print a summary."""
     _setup_logging(verbose)
@@ -107,7 +110,7 @@ def run(scene: Optional[str] = SceneOpt, robots: Optional[int] = RobotsOpt, pres
                 cfg = apply_overrides(cfg, extra)
         else:
             cfg = build_run_config(scene, robots, preset, seed, set_, config, trajectory, variant)
-        result = _run(cfg, out, run_id, bool(resume), no_prefect)
+        result = _run(cfg, out, run_id, bool(resume), no_prefect, viewer, viewer_save)
     except ScanfleetError as exc:
         _fail(exc)
     _print_summary(result)
@@ -130,7 +133,8 @@ def replay(paths: List[Path] = typer.Argument(..., help="ROS1 .bag files or ROS2
            scene: Optional[str] = typer.Option("", "--scene", help="ground truth to measure against (for simulated recordings)"),
            preset: str = PresetOpt, out: Path = OutOpt, seed: Optional[int] = SeedOpt, set_: Optional[List[str]] = SetOpt,
            config: Optional[Path] = ConfigOpt, run_id: Optional[str] = typer.Option(None, "--run-id"),
-           no_prefect: bool = typer.Option(False, "--no-prefect"), verbose: bool = typer.Option(False, "--verbose", "-v")) -> None:
+           no_prefect: bool = typer.Option(False, "--no-prefect"), viewer: Optional[str] = ViewerOpt,
+           viewer_save: Optional[Path] = ViewerSaveOpt, verbose: bool = typer.Option(False, "--verbose", "-v")) -> None:
     """Replay recorded robots through the iteration DAG (maps and every artifact as in simulation)."""
     _setup_logging(verbose)
     try:
@@ -144,21 +148,31 @@ def replay(paths: List[Path] = typer.Argument(..., help="ROS1 .bag files or ROS2
         cfg = replay_config([str(p) for p in paths], base.to_dict(), robots_from_namespaces, frames_per_iteration, scene or "")
         cfg = apply_overrides(cfg, {"replay.iteration_seconds": iteration_seconds, "replay.estimate_start_transforms": estimate_starts})
         run_id = run_id or replay_run_id([str(p) for p in paths], cfg)
-        result = _run(cfg, out, run_id, False, no_prefect)
+        result = _run(cfg, out, run_id, False, no_prefect, viewer, viewer_save)
     except ScanfleetError as exc:
         _fail(exc)
     _print_summary(result)
 
 
-def _run(cfg, out: Path, run_id: str | None, resume: bool, no_prefect: bool) -> dict:
-    from scanfleet.pipeline import run_reconstruction
+def _run(cfg, out: Path, run_id: str | None, resume: bool, no_prefect: bool, viewer: str | None = None,
+         viewer_save: Path | None = None) -> dict:
+    from scanfleet.pipeline import default_run_id, run_reconstruction
+    from scanfleet.viewer import check_viewer, make_viewer
 
+    viewer = viewer or ("rerun" if viewer_save else None)
+    check_viewer(viewer)  # a missing extra fails here, before the run starts
+    options = {"kind": viewer, "name": run_id or default_run_id(cfg), "save": str(viewer_save) if viewer_save else None}
     if no_prefect:
-        summary = run_reconstruction(cfg, out, run_id, resume=resume)
+        observer = make_viewer(**options)
+        try:
+            summary = run_reconstruction(cfg, out, run_id, resume=resume, observer=observer)
+        finally:
+            if observer is not None:
+                observer.close()
         return {**summary.__dict__, "run_dir": str(summary.run_dir)}
     from scanfleet.flows.reconstruct import reconstruct_flow
 
-    return reconstruct_flow(cfg.to_dict(), str(out), run_id, resume)
+    return reconstruct_flow(cfg.to_dict(), str(out), run_id, resume, viewer=options if viewer else None)
 
 
 @app.command()

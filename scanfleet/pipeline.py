@@ -97,6 +97,7 @@ class RunContext:
     store: RunStore
     capture: Any
     timings: list[dict[str, Any]] = field(default_factory=list)
+    outputs: dict[str, StageOutputs] = field(default_factory=dict)  # this iteration's stage outputs, for an observer
 
     @property
     def scene(self):
@@ -169,6 +170,7 @@ def _timed(ctx: RunContext, iteration: int, stage: str, fn: Callable[[], StageOu
 
         memory_guard(ctx.config.limits.max_rss_mb, what=f"after iteration {iteration} {stage}")
     ctx.timings.append({"iteration": iteration, "stage": stage, "wall_s": time.perf_counter() - start, "cache_hit": out.cache_hit})
+    ctx.outputs[stage] = out
     log.info("iter %d %-12s %s %.2fs", iteration, stage, "cached " if out.cache_hit else "computed", time.perf_counter() - start)
     return out
 
@@ -298,10 +300,11 @@ def build_capture(config: RunConfig):
 
 
 def run_reconstruction(config: RunConfig, out_dir: str | Path = "runs", run_id: str | None = None, resume: bool = False,
-                       executor: Executor | None = None, progress: bool = True, capture=None) -> RunSummary:
+                       executor: Executor | None = None, progress: bool = True, capture=None, observer=None) -> RunSummary:
     """Run (or resume) a whole reconstruction: every iteration's stages, then the final mesh and metrics.
 
-    `capture` defaults to the simulator capture the config describes; a replay passes its own.
+    `capture` defaults to the simulator capture the config describes; a replay passes its own. An `observer`
+    (for example `scanfleet.viewer.RerunViewer`) gets `on_iteration(iteration, stage outputs, config)` after each iteration.
     """
     from tqdm.auto import tqdm
     from tqdm.contrib.logging import logging_redirect_tqdm
@@ -378,6 +381,9 @@ def run_reconstruction(config: RunConfig, out_dir: str | Path = "runs", run_id: 
                     else:
                         capture.set_views(iteration + 1, next_views)
             store.write_timings(iteration, ctx.timings[iter_start:])
+            if observer is not None:
+                observer.on_iteration(iteration, dict(ctx.outputs), config)
+            ctx.outputs.clear()
             store.update_manifest(iterations_done=iteration + 1, views_done=frame_index)
             iteration += 1
             bar.update(1)

@@ -31,8 +31,15 @@ class PrefectExecutor:
 
 @flow(name="reconstruct", log_prints=False, validate_parameters=False)
 def reconstruct_flow(config: dict, out_dir: str = "runs", run_id: str | None = None, resume: bool = False,
-                     progress: bool = True) -> dict:
-    """Run or resume one reconstruction; returns the run summary as a dict."""
-    summary: RunSummary = run_reconstruction(config_from_dict(config), out_dir, run_id, resume,
-                                             executor=PrefectExecutor(), progress=progress)
+                     progress: bool = True, viewer: dict | None = None) -> dict:
+    """Run or resume one reconstruction (with `viewer`: make_viewer's options); returns the run summary as a dict."""
+    from scanfleet.viewer import make_viewer
+
+    observer = make_viewer(**viewer) if viewer else None
+    try:
+        summary: RunSummary = run_reconstruction(config_from_dict(config), out_dir, run_id, resume,
+                                                 executor=PrefectExecutor(), progress=progress, observer=observer)
+    finally:
+        if observer is not None:
+            observer.close()
     return {**summary.__dict__, "run_dir": str(summary.run_dir)}
