@@ -34,7 +34,8 @@ OutOpt = typer.Option(Path("runs"), "--out", help="runs are written to OUT/<run_
 SeedOpt = typer.Option(None, "--seed", help="seed of the scene generator and every random choice")
 SetOpt = typer.Option(None, "--set", help="override a config field: --set section.key=value (repeatable)")
 ConfigOpt = typer.Option(None, "--config", help="a JSON or TOML config file (applied after the preset, before --set)")
-VariantOpt = typer.Option(None, "--variant", help="V1 (frontier swarm) .. V6 (the full method, default); see scanfleet.variants")
+VariantOpt = typer.Option(None, "--variant", help="V1 (frontier swarm) .. V6 (the full method), or ACAMS / MS3DSR "
+                          "(re-implemented baselines); see scanfleet.variants")
 ViewerOpt = typer.Option(None, "--viewer", help="live view of each iteration: rerun (needs the extra: pip install 'scanfleet[viewer]')")
 ViewerSaveOpt = typer.Option(None, "--viewer-save", help="write the viewer's recording to this .rrd file instead of spawning the viewer")
 

@@ -827,6 +827,93 @@ class BsplineConfig:
 
 
 @dataclass(frozen=True)
+class AcamsConfig:
+    """The ACAMS baseline (Guo et al. 2022, re-implemented; `scanfleet.stages.acams`): incomplete-object
+    reconstruction tasks, explorer / reconstructor modes, a modified MDMTSP solved by iterative insertion."""
+
+    min_incompleteness: float = 0.1
+    """An instance gets reconstruction tasks when at least this share of its surface points lies within
+    incomplete_radius of a 3D frontier cell (our stand-in for ACAMS's point-cloud-completion incompleteness score)."""
+    incomplete_radius: float = 0.25
+    """A surface point within this distance (m) of a known-free cell next to unknown space counts as incomplete."""
+    makespan_weight: float = 1.0
+    """w in the MDMTSP objective J = sum_r C_r + w max_r C_r (C_r the open tour time of robot r, s)."""
+    mode_rounds: int = 2
+    """Rounds of the mode-switching search: each round tries switching every robot's mode and keeps the best improving switch."""
+    resolve_tours: bool = True
+    """Re-solve the robot's open ATSP after each insertion (the solver recomputes TSP costs while it assigns)."""
+    held_karp_max_tasks: int = 8
+    """Tours up to this many tasks are re-solved exactly (Held-Karp), longer ones by OR-tools."""
+
+    def validate(self) -> None:
+        _require(0.0 <= self.min_incompleteness <= 1.0, "acams.min_incompleteness must be in [0, 1]")
+        _require(self.incomplete_radius > 0, "acams.incomplete_radius must be positive")
+        _require(self.makespan_weight >= 0, "acams.makespan_weight must be non-negative")
+        _require(self.mode_rounds >= 0, "acams.mode_rounds must be non-negative")
+        _require(1 <= self.held_karp_max_tasks <= 12, "acams.held_karp_max_tasks must be in [1, 12]")
+
+
+@dataclass(frozen=True)
+class Ms3dsrConfig:
+    """The MS3DSR baseline (Hardouin et al. 2023, re-implemented; `scanfleet.stages.ms3dsr`): viewpoints from
+    surface elements at the frontier of the reconstructed surface, TSP-greedy multi-agent next-best-view allocation."""
+
+    element_size: float = 0.5
+    """Surface-frontier cells are grouped into surface elements on a lattice of this edge (m), per normal sector."""
+    normal_sectors: int = 8
+    """Sectors of the horizontal normal direction; cells of one lattice cell and sector make one element."""
+    min_element_cells: int = 3
+    """Elements with fewer surface-frontier cells are left out."""
+    max_normal_tilt_deg: float = 60.0
+    """Elements whose normal is tilted more than this from the horizontal (floors, ceilings, table tops) are left
+    out: a ground robot cannot stand on their normal."""
+    view_distances: tuple[float, ...] = (1.5, 1.0, 2.0)
+    """Distances (m) along the element's normal tried for its viewpoint, in order of preference."""
+    view_angle_offsets_deg: tuple[float, ...] = (0.0, 20.0, -20.0, 40.0, -40.0)
+    """Rotations (degrees) of the normal about z tried when the viewpoint on the normal is not in free space."""
+    gain_radius: float = 1.5
+    """The gain of a viewpoint counts the visible surface-frontier cells within this distance (m) of its element."""
+    min_gain: float = 3.0
+    """A viewpoint that sees fewer surface-frontier cells than this is no task."""
+    max_gain_points: int = 256
+    """The gain counts at most this many target cells (every k-th, scaled by k)."""
+    ray_step_cells: float = 1.0
+    """Step of the occlusion ray cast, in cells."""
+    max_elements: int = 96
+    """At most this many elements per iteration, the largest first."""
+    max_visits: int = 2
+    """An element whose viewpoint was reached this many times without being cleared is dropped; 0 keeps it forever."""
+    cost_weight: float = 0.05
+    """lambda (1/s) of the utility g exp(-lambda c) by which robots take their next viewpoint."""
+    overlap_radius: float = 1.0
+    """Viewpoints within this distance (m) and 60 degrees of yaw of a taken one see much the same: their gain is discounted."""
+    overlap_discount: float = 0.8
+    """Share of the gain removed from the viewpoints that overlap a taken one."""
+    max_viewpoints_per_robot: int = 3
+    """Viewpoints a robot takes per iteration (its next best views), ordered by the tour solver."""
+    task_id_base: int = 2_000_000
+    """Task ids are task_id_base + k (above the reconstruction tasks' base, so no frontier cluster is marked visited)."""
+
+    def validate(self) -> None:
+        _require(self.element_size > 0, "ms3dsr.element_size must be positive")
+        _require(1 <= self.normal_sectors <= 64, "ms3dsr.normal_sectors must be in [1, 64]")
+        _require(self.min_element_cells >= 1, "ms3dsr.min_element_cells must be at least 1")
+        _require(0 <= self.max_normal_tilt_deg < 90, "ms3dsr.max_normal_tilt_deg must be in [0, 90)")
+        _require(len(self.view_distances) >= 1 and all(d > 0 for d in self.view_distances), "ms3dsr.view_distances must be positive")
+        _require(len(self.view_angle_offsets_deg) >= 1 and all(abs(a) <= 180 for a in self.view_angle_offsets_deg),
+                 "ms3dsr.view_angle_offsets_deg needs at least one angle in [-180, 180]")
+        _require(self.gain_radius > 0, "ms3dsr.gain_radius must be positive")
+        _require(self.min_gain >= 0, "ms3dsr.min_gain must be non-negative")
+        _require(self.max_gain_points >= 1 and self.max_elements >= 1, "ms3dsr.max_gain_points and max_elements must be at least 1")
+        _require(0.2 <= self.ray_step_cells <= 2.0, "ms3dsr.ray_step_cells must be in [0.2, 2]")
+        _require(0 <= self.max_visits <= 255, "ms3dsr.max_visits must be in [0, 255]")
+        _require(self.cost_weight >= 0 and self.overlap_radius >= 0, "ms3dsr.cost_weight and overlap_radius must be non-negative")
+        _require(0 <= self.overlap_discount <= 1, "ms3dsr.overlap_discount must be in [0, 1]")
+        _require(self.max_viewpoints_per_robot >= 1, "ms3dsr.max_viewpoints_per_robot must be at least 1")
+        _require(self.task_id_base >= 1, "ms3dsr.task_id_base must be positive")
+
+
+@dataclass(frozen=True)
 class MethodConfig:
     """The four method sections together."""
 
@@ -885,7 +972,8 @@ class RunConfig:
     preset: str = "default"
     """The preset these values started from: smoke, default or paper."""
     variant: str = "V1"
-    """The method variant (scanfleet.variants): V1 frontier swarm ... V6 the full method."""
+    """The method variant (scanfleet.variants): V1 frontier swarm ... V6 the full method, or a re-implemented
+    baseline, ACAMS or MS3DSR."""
     sensor: SensorConfig = field(default_factory=SensorConfig)
     robot: RobotConfig = field(default_factory=RobotConfig)
     capture: CaptureConfig = field(default_factory=CaptureConfig)
@@ -906,6 +994,8 @@ class RunConfig:
     modes: ModeConfig = field(default_factory=ModeConfig)
     improved_kmeans: ImprovedKMeansConfig = field(default_factory=ImprovedKMeansConfig)
     bspline: BsplineConfig = field(default_factory=BsplineConfig)
+    acams: AcamsConfig = field(default_factory=AcamsConfig)
+    ms3dsr: Ms3dsrConfig = field(default_factory=Ms3dsrConfig)
     limits: LimitsConfig = field(default_factory=LimitsConfig)
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
 

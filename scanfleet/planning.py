@@ -111,7 +111,7 @@ def generate_tasks_stage(ctx, iteration: int, fused: StageOutputs, maps, planner
     from scanfleet.pipeline import _timed, ensure_maps
 
     source = _recon_source(ctx)
-    if source == "semantic" and segmented is None:
+    if source in ("semantic", "incompleteness") and segmented is None:
         source = None  # no segmentation in this run (a replay without the clip backend): exploration only
     if gaussians is None:
         source = None
@@ -119,8 +119,9 @@ def generate_tasks_stage(ctx, iteration: int, fused: StageOutputs, maps, planner
     inputs = {"occupancy": fused.hashes["occupancy_cells"], "robots": table_hash(robots), "previous": previous_key,
               "visited": table_hash(previous_tours), "recon_source": str(source),
               "uncertainty": gaussians.hashes["occupied_voxels"] if source else "",
-              "instances": segmented.hashes["segment_instances"] if source == "semantic" else ""}
-    config_json = _planning_config_json(ctx, "frontiers", "esdf", "tasks", "robot", "sensor", "recon_tasks")
+              "instances": segmented.hashes["segment_instances"] if source in ("semantic", "incompleteness") else ""}
+    config_json = _planning_config_json(ctx, "frontiers", "esdf", "tasks", "robot", "sensor", "recon_tasks",
+                                        *_baseline_sections(ctx))
 
     def compute():
         import time
@@ -136,9 +137,15 @@ def generate_tasks_stage(ctx, iteration: int, fused: StageOutputs, maps, planner
         t1 = time.perf_counter()
         planner.frontiers = update_frontiers(maps.occupancy, planner.frontiers, planning.frontiers, floor_z=ctx.floor_z)
         t2 = time.perf_counter()
-        out = generate_tasks(maps.occupancy, planner.frontiers, planner.esdf, planning.tasks, ctx.config.robot, ctx.config.sensor)
+        if _variant(ctx).task_source == "surface_elements":  # MS3DSR: its viewpoints replace the frontier tasks
+            exploration, extra = _surface_element_tasks(ctx, iteration, maps, planner, previous_key, previous_tours)
+            not_method = t2 - t1  # the frontier update is not part of MS3DSR (its artifacts are kept for the loop)
+        else:
+            exploration, extra = generate_tasks(maps.occupancy, planner.frontiers, planner.esdf, planning.tasks,
+                                                ctx.config.robot, ctx.config.sensor).tasks, {}
+            not_method = 0.0
         t3 = time.perf_counter()
-        tasks, pois = out.tasks, None
+        tasks, pois = exploration, None
         if source is not None:
             from scanfleet.stages.recon_tasks import generate_reconstruction_tasks
             from scanfleet.stages.segment import point_instance_array
@@ -147,28 +154,36 @@ def generate_tasks_stage(ctx, iteration: int, fused: StageOutputs, maps, planner
             S = np.stack([voxels[c].to_numpy() for c in ("x", "y", "z")], axis=1).astype(np.float32)
             U = voxels["uncertainty"].to_numpy().astype(np.float32)
             instances = point_instance = None
-            if source == "semantic":
+            if source in ("semantic", "incompleteness"):
                 instances = segmented.table("segment_instances")
                 point_instance = point_instance_array(segmented.table("segment_instance_points"), len(S)).astype(np.int64)
                 point_instance[point_instance == 0] = -1
-            rec = generate_reconstruction_tasks(source, S, U, instances, point_instance, maps.occupancy, planner.esdf,
-                                                ctx.config.recon_tasks, ctx.config.robot, ctx.config.sensor)
+            if source == "incompleteness":  # ACAMS
+                from scanfleet.stages.acams import incompleteness_tasks
+
+                rec = incompleteness_tasks(S, point_instance, instances, maps.occupancy, planner.esdf, ctx.config.acams,
+                                           ctx.config.recon_tasks, ctx.config.robot, ctx.config.sensor)
+            else:
+                rec = generate_reconstruction_tasks(source, S, U, instances, point_instance, maps.occupancy, planner.esdf,
+                                                    ctx.config.recon_tasks, ctx.config.robot, ctx.config.sensor)
             pois = rec.pois
             if rec.tasks.num_rows:
-                tasks = pa.concat_tables([out.tasks, rec.tasks.cast(out.tasks.schema)])
+                tasks = pa.concat_tables([exploration, rec.tasks.cast(exploration.schema)])
         t4 = time.perf_counter()
         cells, clusters = frontier_state_tables(planner.frontiers)
-        times = _times([("T_task", -1, t4 - t0), ("esdf", -1, t1 - t0), ("frontiers", -1, t2 - t1), ("viewpoints", -1, t3 - t2),
-                        ("reconstruction_tasks", -1, t4 - t3)])
+        times = _times([("T_task", -1, t4 - t0 - not_method), ("esdf", -1, t1 - t0), ("frontiers", -1, t2 - t1),
+                        ("viewpoints", -1, t3 - t2), ("reconstruction_tasks", -1, t4 - t3)])
         tables = {"frontiers": frontiers_table(planner.frontiers), "tasks": tasks, "frontier_cells": cells,
                   "frontier_clusters": clusters, "planning_times": times}
         if pois is not None:
             tables["pois"] = pois
+        tables.update(extra)
         return tables, None
 
     out = _timed(ctx, iteration, "generate_tasks", lambda: run_stage(
         ctx.store, iteration, "generate_tasks", config_json,
-        code_version(frontiers_module, tasks_module, esdf_module, compute_esdf, _recon_module()), inputs, compute))
+        code_version(frontiers_module, tasks_module, esdf_module, compute_esdf, _recon_module(), *_baseline_code(ctx)),
+        inputs, compute))
     if not out.cache_hit:
         planner.frontiers_key = out.key
     return out
@@ -181,7 +196,8 @@ def cluster_stage(ctx, iteration: int, generated: StageOutputs, fused: StageOutp
 
     inputs = {"tasks": generated.hashes["tasks"], "robots": table_hash(robots), "occupancy": fused.hashes["occupancy_cells"],
               "variant": ctx.config.variant}
-    config_json = _planning_config_json(ctx, "cluster", "esdf", "paths", "robot", "modes", "improved_kmeans")
+    config_json = _planning_config_json(ctx, "cluster", "esdf", "paths", "robot", "modes", "improved_kmeans",
+                                        *_baseline_sections(ctx))
 
     def compute():
         import time
@@ -200,7 +216,15 @@ def cluster_stage(ctx, iteration: int, generated: StageOutputs, fused: StageOutp
 
         variant = get_variant(ctx.config.variant)
         tables = {}
-        if not variant.mode_assignment and variant.clustering == "plain":
+        if variant.clustering in ("acams", "ms3dsr"):  # a baseline's own assignment (scanfleet.stages.baselines)
+            from scanfleet.stages.baselines import baseline_assignment
+
+            out = baseline_assignment(variant.clustering, tasks, states, planner.esdf, ctx.config.acams, ctx.config.ms3dsr,
+                                      ctx.config.paths, ctx.config.robot)
+            assignment = out.assignment
+            if out.modes is not None:
+                tables["modes"] = out.modes
+        elif not variant.mode_assignment and variant.clustering == "plain":
             assignment = cluster_tasks(tasks, states, ctx.config.cluster, reachable).assignment  # the baseline (V1-V4)
         else:
             from scanfleet.stages.improved_kmeans import cluster_by_mode
@@ -224,7 +248,8 @@ def cluster_stage(ctx, iteration: int, generated: StageOutputs, fused: StageOutp
 
     return _timed(ctx, iteration, "cluster", lambda: run_stage(
         ctx.store, iteration, "cluster", config_json,
-        code_version(cluster_module, components_at, improved_kmeans_module, modes_module), inputs, compute))
+        code_version(cluster_module, components_at, improved_kmeans_module, modes_module, *_baseline_code(ctx)), inputs,
+        compute))
 
 
 def plan_paths_stage(ctx, iteration: int, generated: StageOutputs, clustered: StageOutputs, fused: StageOutputs, maps,
@@ -263,6 +288,43 @@ def _recon_module():
     from scanfleet.stages import recon_tasks
 
     return recon_tasks
+
+
+# -- the re-implemented baselines (ACAMS, MS3DSR): their config section and code join the keys of their runs only --
+
+def _variant(ctx):
+    from scanfleet.variants import get_variant
+
+    return get_variant(ctx.config.variant)
+
+
+def _baseline_sections(ctx) -> tuple[str, ...]:
+    name = _variant(ctx).clustering
+    return (name,) if name in ("acams", "ms3dsr") else ()
+
+
+def _baseline_code(ctx) -> tuple:
+    if not _baseline_sections(ctx):
+        return ()
+    from scanfleet.stages import acams, baselines, ms3dsr
+
+    return (baselines, acams, ms3dsr)
+
+
+def _surface_element_tasks(ctx, iteration: int, maps, planner: PlannerState, previous_key: str,
+                           previous_tours: pa.Table | None) -> tuple[pa.Table, dict[str, pa.Table]]:
+    """MS3DSR's tasks and its tables (surface elements, element visits carried on from the previous iteration)."""
+    from scanfleet.stages.ms3dsr import surface_element_tasks, update_element_visits, visits_dict, visits_table
+
+    cfg = ctx.config.ms3dsr
+    visits: dict[int, int] = {}
+    previous = ctx.store.outputs(iteration - 1, "generate_tasks") if iteration > 0 and previous_key else None
+    if previous is not None and "surface_element_visits" in previous.hashes:
+        visits = update_element_visits(visits_dict(previous.table("surface_element_visits")), previous.table("tasks"),
+                                       previous_tours, cfg.task_id_base)
+    out = surface_element_tasks(maps.occupancy, planner.esdf, cfg, ctx.config.frontiers, ctx.floor_z, ctx.config.robot,
+                                ctx.config.sensor, visits)
+    return out.tasks, {"surface_elements": out.elements, "surface_element_visits": visits_table(visits)}
 
 
 def planning_time_rows(iteration: int, outputs: list[StageOutputs]) -> list[dict[str, Any]]:

@@ -416,12 +416,36 @@ MODES = _schema(
     [
         _f("robot", pa.int32(), doc="robot index, 0-based"),
         _f("mode", pa.string(), doc="'exploration' or 'reconstruction'"),
-        _f("n_exp_local", pa.int32(), "tasks", doc="exploration tasks within d_local of the robot"),
-        _f("n_rec_local", pa.int32(), "tasks", doc="reconstruction tasks within d_local of the robot"),
+        _f("n_exp_local", pa.int32(), "tasks", doc="exploration tasks within d_local of the robot (ACAMS: in its tour)"),
+        _f("n_rec_local", pa.int32(), "tasks", doc="reconstruction tasks within d_local of the robot (ACAMS: in its tour)"),
         _f("score", pa.int32(), "tasks", doc="n_exp_local - n_rec_local"),
         _f("rank", pa.int32(), doc="position in the ranking, 0 = first to explore"),
     ],
     "mode of each robot for this iteration, with the counts that decided it",
+)
+
+SURFACE_ELEMENTS = _schema(
+    [
+        _f("element_id", pa.int64(), doc="lattice cell and normal sector of the element (stable while the grid is)"),
+        _f("x", pa.float64(), "m", "world", "mean of the element's surface-frontier cell centres"),
+        _f("y", pa.float64(), "m", "world"),
+        _f("z", pa.float64(), "m", "world"),
+        _f("nx", pa.float64(), "", "world", "unit surface normal, toward the observed free side"),
+        _f("ny", pa.float64(), "", "world"),
+        _f("nz", pa.float64(), "", "world"),
+        _f("n_cells", pa.int32(), "cells", doc="surface-frontier cells of the element"),
+        _f("n_candidates", pa.int32(), doc="candidate viewpoints along the normal in reachable free space"),
+        _f("task_id", pa.int64(), doc="task made from the element's best viewpoint; -1 when none"),
+    ],
+    "MS3DSR surface elements: occupied cells next to the frontier of the known space, grouped, with a normal",
+)
+
+SURFACE_ELEMENT_VISITS = _schema(
+    [
+        _f("element_id", pa.int64()),
+        _f("visits", pa.int32(), doc="times a robot reached a viewpoint of the element"),
+    ],
+    "MS3DSR planner state: how often each surface element's viewpoint was reached",
 )
 
 ARTIFACTS: dict[str, pa.Schema] = {
@@ -454,6 +478,8 @@ ARTIFACTS: dict[str, pa.Schema] = {
     "prune_log": PRUNE_LOG,
     "pois": POIS,
     "modes": MODES,
+    "surface_elements": SURFACE_ELEMENTS,
+    "surface_element_visits": SURFACE_ELEMENT_VISITS,
 }
 
 

@@ -1,4 +1,5 @@
-"""The paper's ablation variants V1-V6 as named compositions of task sources, collaboration and trajectories.
+"""The paper's ablation variants V1-V6 and the two re-implemented baselines (ACAMS, MS3DSR) as named compositions
+of task sources, collaboration and trajectories.
 
 Each variant fixes (see `VARIANTS`):
 - `run_overrides`: dotted overrides of existing RunConfig sections (`tasks.use_pitch`, `paths.trajectory_backend`),
@@ -6,12 +7,17 @@ Each variant fixes (see `VARIANTS`):
 - `method_overrides`: dotted overrides of the method sections of `scanfleet.stages.method_config`
   (`recon_tasks.*`, `modes.*`, `improved_kmeans.*`, `bspline.*`), applied by `Variant.method_config`
   (and by `apply_overrides` once those sections are part of RunConfig);
+- `task_source`: the exploration task generator, 'frontiers' (FUEL frontier clusters, `scanfleet.stages.tasks`)
+  or 'surface_elements' (MS3DSR's viewpoints on surface elements, `scanfleet.stages.ms3dsr`);
 - `recon_source`: the reconstruction task generator, None (exploration only), 'surface' (surface
-  uncertainty, `surface_tasks`) or 'semantic' (Algorithm 1, `reconstruction_tasks`);
+  uncertainty, `surface_tasks`), 'semantic' (Algorithm 1, `reconstruction_tasks`) or 'incompleteness'
+  (ACAMS's incomplete objects, `scanfleet.stages.acams.incompleteness_tasks`);
 - `mode_assignment`: True splits robots into exploration and reconstruction modes (`assign_modes`) and
   clusters each mode's tasks among its robots; False merges all tasks and robots into one pool;
 - `clustering`: 'plain' (K-means + Hungarian, `scanfleet.stages.cluster`), 'dong' (Dong et al. 2019's
-  capacity model) or 'improved' (the paper's improved K-means), see `cluster_by_mode`;
+  capacity model) or 'improved' (the paper's improved K-means), see `cluster_by_mode`; or a baseline's own
+  assignment, 'acams' (modes and the modified MDMTSP) or 'ms3dsr' (TSP-greedy allocation), see
+  `scanfleet.stages.baselines.baseline_assignment`;
 - `trajectory_backend`: 'polyline' (the smoothed grid path) for V1-V5 and 'bspline' for V6 in this build: on
   apartment the B-spline V1 covered 0.94 of the free space against 0.998 with the polyline (recall 0.76 against
   0.86), so the B-spline stays with the full method until it is tuned; `--set paths.trajectory_backend=...` changes it.
@@ -38,8 +44,11 @@ from scanfleet.config import MethodConfig
 
 log = logging.getLogger(__name__)
 
-RECON_SOURCES = (None, "surface", "semantic")
-CLUSTERINGS = ("plain", "dong", "improved")
+TASK_SOURCES = ("frontiers", "surface_elements")
+RECON_SOURCES = (None, "surface", "semantic", "incompleteness")
+CLUSTERINGS = ("plain", "dong", "improved", "acams", "ms3dsr")
+BASELINES = ("ACAMS", "MS3DSR")
+"""The re-implemented planners of the paper's Table II (not ablation variants)."""
 METHOD_SECTIONS = ("recon_tasks", "modes", "improved_kmeans", "bspline")
 
 
@@ -55,8 +64,11 @@ class Variant:
     trajectory_backend: str = "bspline"
     run_overrides: Mapping[str, Any] = field(default_factory=dict)
     method_overrides: Mapping[str, Any] = field(default_factory=dict)
+    task_source: str = "frontiers"
 
     def __post_init__(self) -> None:
+        if self.task_source not in TASK_SOURCES:
+            raise ConfigError(f"variant {self.name}: task_source must be one of {TASK_SOURCES}, not {self.task_source!r}")
         if self.recon_source not in RECON_SOURCES:
             raise ConfigError(f"variant {self.name}: recon_source must be one of {RECON_SOURCES}, not {self.recon_source!r}")
         if self.clustering not in CLUSTERINGS:
@@ -131,6 +143,16 @@ VARIANTS: dict[str, Variant] = {
         "V6", "the full method: V5 with the improved K-means (count and internal-distance balance) and B-spline trajectories",
         recon_source="semantic", mode_assignment=True, clustering="improved", run_overrides={"tasks.use_pitch": True},
         method_overrides={"recon_tasks.source": "semantic", "improved_kmeans.capacity_model": "improved"}),
+    "ACAMS": Variant(
+        "ACAMS", "re-implementation of Guo et al. 2022: frontier exploration + incomplete-object reconstruction tasks, "
+        "explorer/reconstructor modes, modified MDMTSP by iterative insertion with TSP re-solves",
+        recon_source="incompleteness", mode_assignment=False, clustering="acams", trajectory_backend="polyline",
+        run_overrides={"tasks.use_pitch": True}),
+    "MS3DSR": Variant(
+        "MS3DSR", "re-implementation of Hardouin et al. 2023: viewpoints on surface-frontier elements along their "
+        "normals, multi-agent next-best-view routing with TSP-greedy allocation",
+        recon_source=None, mode_assignment=False, clustering="ms3dsr", trajectory_backend="polyline",
+        task_source="surface_elements", run_overrides={"tasks.use_pitch": True}),
 }
 
 DEFAULT_VARIANT = "V6"
@@ -172,14 +194,17 @@ class VariantIterationPlan(NamedTuple):
 
 def plan_variant_iteration(variant: Variant, grid, frontier_state, robot_states: np.ndarray, planning, robot_cfg, sensor,
                            method: MethodConfig | None = None, surface: SurfaceInputs | None = None,
-                           start_time_s=0.0) -> VariantIterationPlan:
+                           start_time_s=0.0, acams=None, ms3dsr=None) -> VariantIterationPlan:
     """ESDF, frontiers, exploration and reconstruction tasks, modes, clustering and paths of robots (R, 5) for one variant.
 
     `planning` is a PlanningConfig (the variant's run overrides are applied to it), `method` the method
     sections (the variant's method overrides applied on top). T_task covers the ESDF, frontiers,
     exploration viewpoints and reconstruction tasks; T_colla the reachability, modes and clustering;
-    T_sr each robot's tour and trajectory (the shared grid graph is `paths_shared_s`).
+    T_sr each robot's tour and trajectory (the shared grid graph is `paths_shared_s`). `acams` and `ms3dsr` are the
+    baselines' config sections (defaults when None).
     """
+    from scanfleet.config import AcamsConfig, Ms3dsrConfig
+    from scanfleet.stages.baselines import ASSIGNMENTS, baseline_assignment
     from scanfleet.schema import empty_table
     from scanfleet.stages.bspline import bspline_backend_registered
     from scanfleet.stages.esdf import components_at, compute_esdf
@@ -198,9 +223,25 @@ def plan_variant_iteration(variant: Variant, grid, frontier_state, robot_states:
     t1 = time.perf_counter()
     frontier_state = update_frontiers(grid, frontier_state, planning.frontiers, floor_z=planning.esdf.floor_z)
     t2 = time.perf_counter()
-    exploration = generate_tasks(grid, frontier_state, esdf, planning.tasks, robot_cfg, sensor).tasks
+    acams, ms3dsr = acams or AcamsConfig(), ms3dsr or Ms3dsrConfig()
+    if variant.task_source == "surface_elements":
+        from scanfleet.stages.ms3dsr import surface_element_tasks
+
+        exploration = surface_element_tasks(grid, esdf, ms3dsr, planning.frontiers, planning.esdf.floor_z, robot_cfg,
+                                            sensor).tasks
+    else:
+        exploration = generate_tasks(grid, frontier_state, esdf, planning.tasks, robot_cfg, sensor).tasks
     t3 = time.perf_counter()
-    if variant.recon_source is not None and surface is not None:
+    if variant.recon_source == "incompleteness":
+        from scanfleet.stages.acams import incompleteness_tasks
+
+        if surface is not None and surface.point_instance is not None:
+            rec_out = incompleteness_tasks(surface.S, surface.point_instance, surface.instances, grid, esdf, acams,
+                                           method.recon_tasks, robot_cfg, sensor)
+            reconstruction, pois = rec_out.tasks, rec_out.pois
+        else:
+            reconstruction, pois = empty_table("tasks"), POIS.empty_table()
+    elif variant.recon_source is not None and surface is not None:
         rec_out = generate_reconstruction_tasks(variant.recon_source, surface.S, surface.U, surface.instances,
                                                 surface.point_instance, grid, esdf, method.recon_tasks, robot_cfg, sensor)
         reconstruction, pois = rec_out.tasks, rec_out.pois
@@ -221,7 +262,12 @@ def plan_variant_iteration(variant: Variant, grid, frontier_state, robot_states:
                              None if reachable is None else reachable[:n_exp],
                              None if reachable is None else reachable[n_exp:]).modes
     t5 = time.perf_counter()
-    cluster_out = cluster_by_mode(tasks, modes, states, method.improved_kmeans, variant.clustering, reachable, planning.cluster)
+    if variant.clustering in ASSIGNMENTS:
+        cluster_out = baseline_assignment(variant.clustering, tasks, states, esdf, acams, ms3dsr, planning.paths, robot_cfg)
+        modes = cluster_out.modes
+    else:
+        cluster_out = cluster_by_mode(tasks, modes, states, method.improved_kmeans, variant.clustering, reachable,
+                                      planning.cluster)
     t6 = time.perf_counter()
     if planning.paths.trajectory_backend == "bspline":
         with bspline_backend_registered(esdf, method.bspline):

@@ -10,24 +10,36 @@ from scanfleet.config import MethodConfig
 from scanfleet.stages.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 from scanfleet.stages.paths import TRAJECTORY_BACKENDS
 from scanfleet.variants import (
-    DEFAULT_VARIANT, VARIANTS, SurfaceInputs, apply_method_overrides, get_variant, plan_variant_iteration,
+    BASELINES, DEFAULT_VARIANT, VARIANTS, SurfaceInputs, apply_method_overrides, get_variant, plan_variant_iteration,
 )
 
 RES = 0.1
 ROBOT = RobotConfig()
 SENSOR = SensorConfig()
+ABLATION = {n: v for n, v in VARIANTS.items() if n not in BASELINES}
 
 
 def test_the_six_variants_and_what_each_composes():
-    assert list(VARIANTS) == ["V1", "V2", "V3", "V4", "V5", "V6"] and DEFAULT_VARIANT == "V6"
-    assert [v.run_overrides["tasks.use_pitch"] for v in VARIANTS.values()] == [False, True, True, True, True, True]
-    assert [v.recon_source for v in VARIANTS.values()] == [None, None, "surface", "semantic", "semantic", "semantic"]
-    assert [v.mode_assignment for v in VARIANTS.values()] == [False, False, False, False, True, True]
-    assert [v.clustering for v in VARIANTS.values()] == ["plain", "plain", "plain", "plain", "dong", "improved"]
+    assert list(ABLATION) == ["V1", "V2", "V3", "V4", "V5", "V6"] and DEFAULT_VARIANT == "V6"
+    assert [v.run_overrides["tasks.use_pitch"] for v in ABLATION.values()] == [False, True, True, True, True, True]
+    assert [v.recon_source for v in ABLATION.values()] == [None, None, "surface", "semantic", "semantic", "semantic"]
+    assert [v.mode_assignment for v in ABLATION.values()] == [False, False, False, False, True, True]
+    assert [v.clustering for v in ABLATION.values()] == ["plain", "plain", "plain", "plain", "dong", "improved"]
+    assert {v.task_source for v in ABLATION.values()} == {"frontiers"}
     # the B-spline goes with the full method; V1-V5 keep the smoothed grid path (measured better on apartment)
-    assert {n: v.trajectory_backend for n, v in VARIANTS.items()} == {**{f"V{i}": "polyline" for i in range(1, 6)}, "V6": "bspline"}
+    assert {n: v.trajectory_backend for n, v in ABLATION.items()} == {**{f"V{i}": "polyline" for i in range(1, 6)}, "V6": "bspline"}
     assert all(v.description and v.name == k for k, v in VARIANTS.items())
-    assert not {"ACAMS", "MS3DSR"} & set(VARIANTS)
+
+
+def test_the_two_baselines_are_variants_of_their_own():
+    assert list(VARIANTS)[6:] == list(BASELINES) == ["ACAMS", "MS3DSR"]
+    acams, ms3dsr = VARIANTS["ACAMS"], VARIANTS["MS3DSR"]
+    assert (acams.task_source, acams.recon_source, acams.clustering) == ("frontiers", "incompleteness", "acams")
+    assert (ms3dsr.task_source, ms3dsr.recon_source, ms3dsr.clustering) == ("surface_elements", None, "ms3dsr")
+    assert not acams.mode_assignment and not ms3dsr.mode_assignment  # ACAMS switches modes inside its own solver
+    assert {acams.trajectory_backend, ms3dsr.trajectory_backend} == {"polyline"}
+    assert all("re-implementation" in v.description for v in (acams, ms3dsr))
+    assert get_variant("acams") is acams and RunConfig(variant="MS3DSR").validate().variant == "MS3DSR"
 
 
 def test_overrides_apply_to_the_run_config_and_the_method_sections():
@@ -36,7 +48,7 @@ def test_overrides_apply_to_the_run_config_and_the_method_sections():
         assert config.tasks.use_pitch == variant.run_overrides["tasks.use_pitch"]
         assert config.paths.trajectory_backend == variant.trajectory_backend
         method = variant.method_config()
-        if variant.recon_source is not None:
+        if variant.recon_source in ("surface", "semantic"):
             assert method.recon_tasks.source == variant.recon_source
         if variant.clustering in ("dong", "improved"):
             assert method.improved_kmeans.capacity_model == variant.clustering
@@ -73,7 +85,7 @@ def small_world():
     return grid, SurfaceInputs(S, U, instances, point_instance), robots
 
 
-@pytest.mark.parametrize("name", list(VARIANTS))
+@pytest.mark.parametrize("name", list(ABLATION))
 def test_one_planning_iteration_of_each_variant(name):
     variant = VARIANTS[name]
     grid, surface, robots = small_world()
@@ -101,4 +113,24 @@ def test_one_planning_iteration_of_each_variant(name):
             assert kind_of[tid] == mode_of[r]
     else:
         assert plan.modes is None
+    assert plan.paths.next_views.num_rows > 0
+
+
+@pytest.mark.parametrize("name", list(BASELINES))
+def test_one_planning_iteration_of_each_baseline(name):
+    grid, surface, robots = small_world()
+    grid.observed[25:31, 22:27, 1:9] = False  # unknown space south of the box: the box is incomplete (ACAMS)
+    plan = plan_variant_iteration(VARIANTS[name], grid, None, robots, PlanningConfig(esdf=EsdfConfig()), ROBOT, SENSOR,
+                                  surface=surface)
+    t = plan.timings
+    assert t["T_task"] > 0 and t["T_colla"] > 0 and len(t["T_sr"]) == 2
+    ids = set(plan.tasks["task_id"].to_pylist())
+    assert set(plan.assignment["task_id"].to_pylist()) <= ids and plan.assignment.num_rows > 0
+    if name == "ACAMS":
+        assert set(plan.tasks["kind"].to_pylist()) == {"exploration", "reconstruction"}
+        assert set(plan.pois["instance_id"].to_pylist()) == {4} and plan.modes.num_rows == 2
+        assert sorted(plan.assignment["task_id"].to_pylist()) == sorted(ids)  # the robots reach every task here
+    else:
+        assert set(plan.tasks["kind"].to_pylist()) == {"exploration"} and plan.modes is None
+        assert min(ids) >= 2_000_000 and plan.assignment.num_rows <= 2 * 3
     assert plan.paths.next_views.num_rows > 0

@@ -11,8 +11,8 @@ After the runs, `<out>/bench_<name>/` gets:
 - `runs.csv`: one row per run (metrics, per-iteration mean T_task/T_colla/T_sr, status);
 - `summary.csv`: per scene and method, mean and standard deviation over seeds of every metric;
 - `summary.md`: the paper's two tables for our scenes (Table I, the ablation with quality and
-  efficiency side by side; Table II, the comparison with other planners, rows only for methods
-  that exist), with what made them;
+  efficiency side by side, V1-V6; Table II, the comparison with the re-implemented baselines ACAMS and
+  MS3DSR and V6, rows for the methods in the sweep), with what made them;
 - `coverage_vs_views.png` (coverage of the reachable free space against views taken, per method),
   `psnr_vs_budget.png` (only when a scene was run at several view budgets: PSNR is measured once,
   at the end of a run) and `trajectories_<scene>.png` (each method's top-down run picture in a row);
@@ -52,49 +52,16 @@ log = logging.getLogger(__name__)
 
 # -- variants ---------------------------------------------------------------------------------------
 
-FALLBACK_VARIANTS: dict[str, dict[str, Any]] = {
-    "V1": {},
-    "V2": {"tasks.use_pitch": True},
-}
-"""What the loop ran before it had a `variant` config field: V1 the default planner, V2 with pitch."""
-
-FALLBACK_DESCRIPTIONS: dict[str, str] = {
-    "V1": "FUEL swarm: frontier exploration tasks, plain K-means, pitch 0, polyline paths (the default planner)",
-    "V2": "V1 + a camera pitch chosen per exploration viewpoint (tasks.use_pitch)",
-}
-
 COMPARISON_METHODS: tuple[str, ...] = ("ACAMS", "MS3DSR", "V6")
-"""Rows of Table II (the comparison with existing planners), the paper's order; V6 is 'ours'."""
-
-
-def _variants_module():
-    """scanfleet.variants when it exposes its own `variant_overrides(name)`, else None."""
-    try:
-        import scanfleet.variants as module
-    except ImportError:
-        return None
-    return module if callable(getattr(module, "variant_overrides", None)) else None
-
-
-def _loop_runs_variants() -> bool:
-    """Whether RunConfig has the `variant` field, i.e. the loop runs every variant of scanfleet.variants.VARIANTS."""
-    import dataclasses
-
-    from scanfleet.config import RunConfig
-
-    return "variant" in {f.name for f in dataclasses.fields(RunConfig)}
+"""Rows of Table II (the comparison with existing planners), the paper's order; V6 is 'ours'. ACAMS and MS3DSR are
+our re-implementations of the two baselines (`scanfleet.stages.acams`, `scanfleet.stages.ms3dsr`)."""
 
 
 def available_variants() -> list[str]:
-    """Names of the variants a sweep can run: scanfleet.variants' when the loop runs them, else V1 and V2."""
-    module = _variants_module()
-    if module is not None and callable(getattr(module, "available_variants", None)):
-        return list(module.available_variants())
-    if module is not None or _loop_runs_variants():
-        from scanfleet.variants import VARIANTS
+    """Names of the variants a sweep can run: every one of scanfleet.variants (V1-V6, ACAMS, MS3DSR)."""
+    from scanfleet.variants import VARIANTS
 
-        return list(VARIANTS)
-    return list(FALLBACK_VARIANTS)
+    return list(VARIANTS)
 
 
 def _canonical_variant(name: str) -> str:
@@ -102,35 +69,23 @@ def _canonical_variant(name: str) -> str:
 
 
 def variant_overrides(name: str) -> dict[str, Any]:
-    """The config overrides that make a run the named variant; ConfigError naming the available ones otherwise.
+    """The config overrides that make a run the named variant (the `variant` field, on which the loop dispatches,
+    and the variant's own settings, `scanfleet.config.variant_overrides`); ConfigError naming the available ones."""
+    from scanfleet.config import variant_overrides as config_variant_overrides
 
-    With the `variant` config field the overrides set it (the loop dispatches on it) together with
-    the variant's own settings (`scanfleet.config.variant_overrides`); before it, the fallback table.
-    """
     key = _canonical_variant(name)
     available = available_variants()
     if key not in available:
-        raise ConfigError(f"unknown variant {name!r}; available variants: {', '.join(available)}"
-                          + ("" if {"ACAMS", "MS3DSR"} & set(available) else " (ACAMS and MS3DSR are not in the loop yet)"))
-    module = _variants_module()
-    if module is not None:
-        return dict(module.variant_overrides(key))
-    if _loop_runs_variants():
-        from scanfleet.config import variant_overrides as config_variant_overrides
-
-        return {"variant": key, **config_variant_overrides(key)}
-    return dict(FALLBACK_VARIANTS[key])
+        raise ConfigError(f"unknown variant {name!r}; available variants: {', '.join(available)}")
+    return {"variant": key, **config_variant_overrides(key)}
 
 
 def variant_description(name: str) -> str:
     """One line saying what a variant is, for the tables."""
-    if _variants_module() is not None or _loop_runs_variants():
-        from scanfleet.variants import VARIANTS
+    from scanfleet.variants import VARIANTS
 
-        variant = VARIANTS.get(name)
-        if variant is not None:
-            return str(getattr(variant, "description", ""))
-    return FALLBACK_DESCRIPTIONS.get(name, "")
+    variant = VARIANTS.get(name)
+    return str(variant.description) if variant is not None else ""
 
 
 # -- presets ----------------------------------------------------------------------------------------
@@ -545,12 +500,16 @@ def summary_markdown(name: str, sweep: dict[str, Any], summary: pd.DataFrame, pe
     quality_efficiency = list(METRIC_COLUMNS)
     comparison = [c for c in METRIC_COLUMNS if c.key in COMPARISON_KEYS]
     lines += ["## Table I: ablation (quality and efficiency side by side)", ""]
+    from scanfleet.variants import BASELINES
+
     for scene in scenes:
-        part = summary[summary["scene"] == scene]
+        scene_rows = summary[summary["scene"] == scene] if len(summary) else summary
+        part = scene_rows[~scene_rows["method"].isin(BASELINES)] if len(scene_rows) else scene_rows  # the ablation: V1-V6
         facts = per_run[per_run["scene"] == scene].iloc[0]
         lines += [f"### {scene} ({facts['view_budget']} views, {facts['robots']} robots)", ""]
         lines += [_metric_table(part, quality_efficiency, ("quality",), lambda m: m) if len(part) else
-                  "No complete run of this scene.", ""]
+                  "No complete run of this scene." if not len(scene_rows) else "Only baselines ran on this scene (Table II).",
+                  ""]
     lines += ["## Table II: comparison with existing planners", ""]
     present = [m for m in COMPARISON_METHODS if len(summary) and (summary["method"] == m).any()]
     missing = [m for m in COMPARISON_METHODS if m not in present]
@@ -560,13 +519,8 @@ def summary_markdown(name: str, sweep: dict[str, Any], summary: pd.DataFrame, pe
             if len(part):
                 lines += [f"### {scene}", "", _metric_table(part, comparison, ("quality", "efficiency"),
                                                             lambda m: "Ours (V6)" if m == "V6" else m), ""]
-    unavailable = [m for m in missing if m not in available_variants()]
-    not_swept = [m for m in missing if m not in unavailable]
-    if unavailable:
-        lines += [f"No row for {', '.join(unavailable)}: not in the loop yet (a sweep runs the available variants: "
-                  f"{', '.join(available_variants())}).", ""]
-    if not_swept:
-        lines += [f"No row for {', '.join(not_swept)}: not in this sweep.", ""]
+    if missing:
+        lines += [f"No row for {', '.join(missing)}: not in this sweep.", ""]
     notes = []
     for column in METRIC_COLUMNS:
         reason = not_applicable_reason(column.key, per_run)

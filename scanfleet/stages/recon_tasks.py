@@ -125,6 +125,19 @@ def candidate_viewpoints(poi: np.ndarray, esdf: Esdf, grid: OccupancyGrid, cfg: 
     return candidate_viewpoints_batch(np.asarray(poi, float).reshape(1, 3), esdf, grid, cfg, robot_cfg)[0]
 
 
+def viewpoint_positions_free(xy: np.ndarray, esdf: Esdf, grid: OccupancyGrid) -> np.ndarray:
+    """(N,) bool: whether a camera at xy (N, 2) m and camera height stands on a reachable ESDF cell in a known free grid cell."""
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    ok = esdf.lookup(esdf.reachable, xy, outside=False)
+    cells = grid.world_to_cell(np.concatenate([xy, np.full((len(xy), 1), esdf.camera_z)], axis=1))
+    ok &= grid.inside(cells)
+    if ok.any():
+        c = cells[ok]
+        free = grid.observed[c[:, 0], c[:, 1], c[:, 2]] & ~(grid.log_odds[c[:, 0], c[:, 1], c[:, 2]] > grid.cfg.occupied_threshold)
+        ok[np.flatnonzero(ok)[~free]] = False
+    return ok
+
+
 def candidate_viewpoints_batch(pois: np.ndarray, esdf: Esdf, grid: OccupancyGrid, cfg: ReconTaskConfig,
                                robot_cfg: RobotConfig) -> list[np.ndarray]:
     """Per POI of pois (J, 3) m its (C_j, 5) candidate viewpoints (see candidate_viewpoints), all POIs at once."""
@@ -134,16 +147,8 @@ def candidate_viewpoints_batch(pois: np.ndarray, esdf: Esdf, grid: OccupancyGrid
     angles = np.radians(np.arange(0.0, 360.0 - 1e-9, cfg.angle_step_deg))
     ring = np.concatenate([r * np.stack([np.cos(angles), np.sin(angles)], axis=1) for r in cfg.radii])  # (Q, 2)
     xy = pois[:, None, :2] + ring[None]  # (J, Q, 2)
-    flat = xy.reshape(-1, 2)
-    ok = esdf.lookup(esdf.reachable, flat, outside=False)
+    ok = viewpoint_positions_free(xy.reshape(-1, 2), esdf, grid).reshape(xy.shape[:2])
     z = esdf.camera_z
-    cells = grid.world_to_cell(np.concatenate([flat, np.full((len(flat), 1), z)], axis=1))
-    ok &= grid.inside(cells)
-    if ok.any():
-        c = cells[ok]
-        free = grid.observed[c[:, 0], c[:, 1], c[:, 2]] & ~(grid.log_odds[c[:, 0], c[:, 1], c[:, 2]] > grid.cfg.occupied_threshold)
-        ok[np.flatnonzero(ok)[~free]] = False
-    ok = ok.reshape(xy.shape[:2])
     d = pois[:, None, :2] - xy
     horizontal = np.hypot(d[..., 0], d[..., 1])
     yaw = np.arctan2(d[..., 1], d[..., 0])

@@ -51,13 +51,14 @@ def test_variant_overrides_make_the_run_that_variant_and_unknown_names_list_the_
         variant_overrides("V7")
 
 
-def test_fallback_table_when_the_loop_has_no_variant_field(monkeypatch):
-    monkeypatch.setattr(bench, "_loop_runs_variants", lambda: False)
-    monkeypatch.setattr(bench, "_variants_module", lambda: None)
-    assert bench.available_variants() == ["V1", "V2"]
-    assert variant_overrides("V1") == {} and variant_overrides("v2") == {"tasks.use_pitch": True}
-    with pytest.raises(ConfigError, match=r"available variants: V1, V2 \(ACAMS and MS3DSR are not in the loop yet\)"):
-        variant_overrides("V6")
+def test_the_baselines_are_variants_a_sweep_can_run():
+    assert bench.available_variants() == ["V1", "V2", "V3", "V4", "V5", "V6", "ACAMS", "MS3DSR"]
+    for name in ("acams", "MS3DSR"):
+        config = build_config("smoke", overrides=variant_overrides(name))
+        assert config.variant == name.upper() and config.paths.trajectory_backend == "polyline"
+        assert "re-implementation" in bench.variant_description(name.upper())
+    runs = sweep_runs(["tiny"], ["V6", "ACAMS", "MS3DSR"], [0], "smoke")
+    assert len({r.run_id for r in runs}) == 3 and [r.config["variant"] for r in runs] == ["V6", "ACAMS", "MS3DSR"]
 
 
 def test_sweep_configs_are_validated_up_front_and_distinct():
@@ -102,7 +103,17 @@ def test_aggregate_takes_mean_and_spread_over_seeds_and_markdown_shows_both():
     text = bench.summary_markdown("t", {"seeds": [0, 1, 2, 3], "preset": "smoke", "n_workers": 2}, aggregate(both), both,
                                   {}, [], {"commit": "abc"})
     table_two = text.split("## Table II")[1].split("\n## ")[0]
-    assert "| Ours (V6) |" in table_two and "| V1 |" not in table_two and "No row for ACAMS, MS3DSR" in table_two
+    assert "| Ours (V6) |" in table_two and "| V1 |" not in table_two and "No row for ACAMS, MS3DSR: not in this sweep" in table_two
+    # the baselines go to Table II only
+    baselines = pd.DataFrame([{**row, "method": m, "run_id": f"{m}-{row['seed']}"} for row in rows[:3] for m in ("ACAMS", "MS3DSR")])
+    every = pd.concat([both, baselines], ignore_index=True)
+    text = bench.summary_markdown("t", {"seeds": [0, 1, 2, 3], "preset": "smoke", "n_workers": 2}, aggregate(every), every,
+                                  {}, [], {"commit": "abc"})
+    table_one, table_two = text.split("## Table I:")[1].split("## Table II")
+    table_two = table_two.split("\n## ")[0]
+    assert "| V1 |" in table_one and "| V6 |" in table_one and "ACAMS" not in table_one and "MS3DSR" not in table_one
+    assert "| ACAMS |" in table_two and "| MS3DSR |" in table_two and "| Ours (V6) |" in table_two
+    assert "No row for" not in table_two
 
 
 def test_a_metric_that_does_not_apply_is_n_a_with_the_reason():
@@ -182,7 +193,7 @@ def test_smoke_sweep_runs_on_two_dask_workers_and_fills_every_column(smoke_sweep
     markdown = (bench_dir / "summary.md").read_text()
     table_one = markdown.split("## Table I")[1].split("## Table II")[0]
     assert table_one.count("| V1 |") == 2 and table_one.count("| V2 |") == 2 and "n/a" not in table_one
-    assert "No row for ACAMS, MS3DSR: not in the loop yet" in markdown and "No row for V6: not in this sweep" in markdown
+    assert "No row for ACAMS, MS3DSR, V6: not in this sweep" in markdown
     assert "Commit " in markdown and "## Notes" not in markdown
     for name in ("coverage_vs_views.png", "trajectories_studio.png", "trajectories_tiny.png", "runs.csv", "bench.json"):
         assert (bench_dir / name).stat().st_size > 0, name
