@@ -84,8 +84,10 @@ class CaptureConfig:
     """'planner' (autonomous: the planner's next views, rendered by the simulator), 'sweep' (a scripted
     sweep the simulator makes from the scene's floor plan), 'trajectory' (a pose file) or 'replay'
     (recorded frames, see the replay section)."""
-    initial_spin_views: int = 1
-    """Views each robot takes at its start pose, turning in place, before the planner takes over."""
+    initial_spin_views: int = 4
+    """Views each robot takes at its start pose, turning in place, before the planner takes over; 4 views of the
+    90 degree camera make a full turn, so a robot knows the space around itself (one view left robots in a
+    corner boxed in by unknown cells until another robot came by)."""
     trajectory: str = ""
     """Path of a Parquet or CSV trajectory (robot, x, y, z, yaw, pitch or a pose per row); used when source='trajectory'."""
     views_per_iteration: int = 10
@@ -96,6 +98,8 @@ class CaptureConfig:
     """Distance in metres between sweep stations along a room's waypoints."""
     sweep_yaw_steps: int = 4
     """Views per sweep station, spread evenly in yaw."""
+    sweep_pitches_deg: tuple[float, ...] = (0.0,)
+    """Camera pitches (degrees, positive up) taken at each yaw of a sweep station; (-20, 0) also sees the near floor."""
 
     def validate(self) -> None:
         _require(self.source in ("planner", "sweep", "trajectory", "replay"),
@@ -106,6 +110,8 @@ class CaptureConfig:
         _require(self.view_budget >= 1, "capture.view_budget must be at least 1")
         _require(self.sweep_spacing > 0.05, "capture.sweep_spacing must be above 0.05 m")
         _require(self.sweep_yaw_steps >= 1, "capture.sweep_yaw_steps must be at least 1")
+        _require(len(self.sweep_pitches_deg) >= 1 and all(-80 <= p <= 80 for p in self.sweep_pitches_deg),
+                 "capture.sweep_pitches_deg needs at least one pitch, each within -80..80 degrees")
 
 
 @dataclass(frozen=True)

@@ -109,6 +109,7 @@ def sweep_trajectory(scene, n_robots: int, capture: CaptureConfig, robot: RobotC
         assigned[r].append(stations)
         loads[r] += len(stations)
     yaws = np.arange(capture.sweep_yaw_steps) * (2 * np.pi / capture.sweep_yaw_steps)
+    pitches = [float(np.radians(p)) for p in capture.sweep_pitches_deg]
     robots, poses = [], []
     from scanfleet.geometry import viewpoint_to_pose
 
@@ -117,8 +118,9 @@ def sweep_trajectory(scene, n_robots: int, capture: CaptureConfig, robot: RobotC
             for s_index, (x, y) in enumerate(stations):
                 offset = (s_index % 2) * (np.pi / capture.sweep_yaw_steps)  # alternate so yaws interleave
                 for yaw in yaws + offset:
-                    robots.append(r)
-                    poses.append(viewpoint_to_pose(x, y, robot.camera_height, float(yaw), 0.0))
+                    for pitch in pitches:
+                        robots.append(r)
+                        poses.append(viewpoint_to_pose(x, y, robot.camera_height, float(yaw), pitch))
     robots = np.array(robots, np.int32)
     poses = np.stack(poses)
     # thin evenly when the sweep is longer than the budget

@@ -31,7 +31,8 @@ iteration (logged); a mode with robots but no task leaves them idle. Given a rea
 (N, R), the pool splits by reachability: robots that reach the same tasks (one traversable component)
 form a group, each task joins the group of the nearest robot that reaches it, and each group's tasks are
 clustered among its robots (robots that reach none of the pool's tasks get none); tasks no robot of the
-pool reaches go to their nearest robot of the pool (plan_paths drops them and records them as unreachable).
+pool reaches stay unassigned this iteration (counted in the timings as `unreachable_<mode>`): handing them
+to a robot that cannot get there only made plan_paths drop them with a warning.
 """
 
 from __future__ import annotations
@@ -383,8 +384,9 @@ def cluster_by_mode(tasks: pa.Table, modes: pa.Table | None, robot_states: np.nd
         sub = reachable[np.ix_(task_idx, robots)] if reachable is not None else np.ones((len(task_idx), len(robots)), bool)
         local_robot = np.linalg.norm(X[:, None, :] - Rxy[None], axis=2).argmin(axis=1)
         reached = sub.any(axis=1)
-        if (~reached).any():  # no robot of the pool reaches them: their nearest robot (plan_paths drops them)
-            log.debug("%d %s tasks no robot of the mode reaches go to their nearest robot", int((~reached).sum()), mode)
+        if (~reached).any():  # no robot of the pool reaches them: left for a later iteration, when the map opens up
+            log.info("%d %s tasks no robot of that mode reaches: unassigned this iteration", int((~reached).sum()), mode)
+            timings[f"unreachable_{mode}"] = float((~reached).sum())
         # robots with the same reachable set (one traversable component) share their tasks; each task joins the
         # group of the nearest robot that reaches it; robots that reach none of the pool's tasks get nothing
         dist = np.where(sub, np.linalg.norm(X[:, None, :] - Rxy[None], axis=2), np.inf)
@@ -405,9 +407,9 @@ def cluster_by_mode(tasks: pa.Table, modes: pa.Table | None, robot_states: np.nd
             local_robot[rows] = members[res.robot_of_cluster[res.labels]]
             objective += res.objective
         timings[f"objective_{mode}"] = float(objective)
-        robot_of_task[task_idx] = robots[local_robot]
+        robot_of_task[task_idx[reached]] = robots[local_robot[reached]]
         # clusters are matched one-to-one to robots: a task's cluster id is that of its robot's cluster
-        cluster_of_task[task_idx] = next_cluster + local_robot
+        cluster_of_task[task_idx[reached]] = next_cluster + local_robot[reached]
         next_cluster += len(robots)
     done = robot_of_task >= 0
     if not done.any():

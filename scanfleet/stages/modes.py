@@ -15,8 +15,10 @@ that led to each decision.
 Reachability (optional, `exploration_reachable` / `reconstruction_reachable`, (N, R) bool as for the
 clustering): a robot's local counts then include only the tasks it can reach, and the global shares only
 tasks some robot can reach (a robot boxed into its own part of the known map should not be sent to
-reconstruct objects only others can get to). A robot that reaches no task at all is left out of the
-split and ranked last, in exploration mode (it has nothing to do until the map around it opens up).
+reconstruct objects only others can get to). A robot that reaches tasks of one kind only takes that mode
+(a reconstruction-mode robot with no reachable reconstruction task would stand still); the robots that
+reach both kinds fill the rest of the global split by rank. A robot that reaches no task at all is left
+out of the split and ranked last, in exploration mode (it has nothing to do until the map around it opens up).
 """
 
 from __future__ import annotations
@@ -98,19 +100,31 @@ def assign_modes(exploration_tasks: pa.Table | None, reconstruction_tasks: pa.Ta
     n_rec_local = near_rec.sum(axis=1)
     score = n_exp_local - n_rec_local
     nearest_exp = d_exp.min(axis=1) if d_exp.shape[1] else np.full(n_robots, np.inf)
-    active = np.ones(n_robots, bool)
-    if exploration_reachable is not None or reconstruction_reachable is not None:
-        reach_any = np.zeros(n_robots, bool)
-        for mask, n in ((exploration_reachable, len(exp_xy)), (reconstruction_reachable, len(rec_xy))):
-            reach_any |= np.asarray(mask, bool).reshape(n, n_robots).any(axis=0) if mask is not None and n else n > 0
-        if reach_any.any():
-            active = reach_any
+
+    def reaches(mask, n):  # (R,) bool: the robot reaches at least one task of that kind
+        if mask is None or not n:
+            return np.full(n_robots, n > 0)
+        return np.asarray(mask, bool).reshape(n, n_robots).any(axis=0)
+
+    reach_exp, reach_rec = reaches(exploration_reachable, len(exp_xy)), reaches(reconstruction_reachable, len(rec_xy))
+    active = reach_exp | reach_rec
+    if not active.any():
+        active = np.ones(n_robots, bool)
+        reach_exp, reach_rec = np.full(n_robots, len(exp_xy) > 0), np.full(n_robots, len(rec_xy) > 0)
     # lexsort: the last key is the primary one
     rank_order = np.lexsort((np.arange(n_robots), nearest_exp, -n_exp_local, -score, ~active))
     rank = np.empty(n_robots, np.int64)
     rank[rank_order] = np.arange(n_robots)
     n_explore = exploring_robot_count(n_exp, n_rec, int(active.sum()), cfg.min_robots_per_mode)
-    modes = np.where((rank < n_explore) | ~active, EXPLORATION, RECONSTRUCTION)
+    # a robot reaching tasks of one kind only takes that mode; the others fill the rest of the split by rank
+    forced_exp, forced_rec = active & reach_exp & ~reach_rec, active & reach_rec & ~reach_exp
+    flexible = active & reach_exp & reach_rec
+    n_free_explore = int(np.clip(n_explore - forced_exp.sum(), 0, flexible.sum()))
+    flexible_rank = np.empty(n_robots, np.int64)
+    flexible_rank[rank_order] = np.cumsum(flexible[rank_order]) - 1
+    explore = ~(reach_rec & active) | forced_exp | (flexible & (flexible_rank < n_free_explore))
+    modes = np.where(explore, EXPLORATION, RECONSTRUCTION)
+    n_explore = int(explore.sum())
     table = pa.Table.from_arrays([
         pa.array(np.arange(n_robots, dtype=np.int32)), pa.array(modes.tolist(), pa.string()),
         pa.array(n_exp_local.astype(np.int32)), pa.array(n_rec_local.astype(np.int32)),

@@ -189,7 +189,7 @@ def test_unreachable_tasks_move_to_a_robot_of_the_mode_that_reaches_them():
     robot_of = dict(zip(a["task_id"].to_pylist(), a["robot"].to_pylist()))
     ids = tasks["task_id"].to_pylist()
     assert all(robot_of[ids[i]] == 1 for i in range(10))  # the other exploring robot
-    assert robot_of[ids[-1]] in (2, 3)  # kept in its mode; plan_paths drops it
+    assert ids[-1] not in robot_of  # nobody can get there: unassigned this iteration rather than dropped later
     # a robot that reaches none of its mode's tasks gets no cluster: its mode-mate takes them all
     reachable[:16, 0] = False
     a = cluster_by_mode(tasks, modes, robots, CFG, "improved", reachable).assignment

@@ -121,3 +121,31 @@ def test_split_tasks_by_kind_and_config_validation():
     ModeConfig().validate()
     with pytest.raises(ConfigError):
         ModeConfig(d_local=0).validate()
+
+
+def test_a_robot_reaching_one_kind_only_takes_that_mode():
+    # robot 0 reaches only the reconstruction tasks, robots 1 and 2 only exploration tasks: the global share
+    # (3 exploration : 2 reconstruction -> 2 explore) would rank robot 0 first to explore, but it has nothing to
+    # explore, so it reconstructs and the two others explore
+    robots = robots_at([[0, 0], [5, 0], [6, 0]])
+    exp = tasks_at([[0.5, 0], [5.5, 0], [6.5, 0]], "exploration")
+    rec = tasks_at([[0, 1], [5, 1]], "reconstruction", 1_000_000)
+    exp_reach = np.array([[False, True, True], [False, True, True], [False, True, True]])
+    rec_reach = np.array([[True, False, False], [True, False, False]])
+    m = assign_modes(exp, rec, robots, ModeConfig(), exp_reach, rec_reach).modes
+    assert m["mode"].to_pylist() == ["reconstruction", "exploration", "exploration"]
+    # nobody reaches a reconstruction task: every robot explores rather than standing idle in reconstruction mode
+    m = assign_modes(exp, rec, robots, ModeConfig(), np.ones((3, 3), bool), np.zeros((2, 3), bool)).modes
+    assert set(m["mode"].to_pylist()) == {"exploration"}
+
+
+def test_the_robot_that_reaches_both_kinds_reconstructs_when_the_other_can_only_explore():
+    # robot 0 reaches everything and has the best score; robot 1 reaches one exploration task only. The share
+    # (5 : 3 over two robots) gives one explorer: ranking alone would send robot 0 exploring and leave robot 1 in
+    # reconstruction mode with nothing it can reach
+    robots = robots_at([[0, 0], [20, 0]])
+    exp = tasks_at([[1, 0], [2, 0], [3, 0], [4, 0], [19, 0]], "exploration")
+    rec = tasks_at([[0, 1], [1, 1], [2, 1]], "reconstruction", 1_000_000)
+    exp_reach = np.array([[True, False]] * 4 + [[False, True]])
+    m = assign_modes(exp, rec, robots, ModeConfig(), exp_reach, np.array([[True, False]] * 3)).modes
+    assert m["mode"].to_pylist() == ["reconstruction", "exploration"]
