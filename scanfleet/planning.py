@@ -113,13 +113,15 @@ def generate_tasks_stage(ctx, iteration: int, fused: StageOutputs, maps, planner
     source = _recon_source(ctx)
     if source in ("semantic", "incompleteness") and segmented is None:
         source = None  # no segmentation in this run (a replay without the clip backend): exploration only
-    if gaussians is None:
+    if gaussians is None and source != "incompleteness":  # ACAMS reads the segmentation's surface, not U_gs
         source = None
     # the planner reads only the occupancy grid: key on its content, so a TSDF-only change keeps the plans
     inputs = {"occupancy": fused.hashes["occupancy_cells"], "robots": table_hash(robots), "previous": previous_key,
               "visited": table_hash(previous_tours), "recon_source": str(source),
-              "uncertainty": gaussians.hashes["occupied_voxels"] if source else "",
+              "uncertainty": gaussians.hashes["occupied_voxels"] if source in ("surface", "semantic") else "",
               "instances": segmented.hashes["segment_instances"] if source in ("semantic", "incompleteness") else ""}
+    if source == "incompleteness":
+        inputs["surface"] = segmented.hashes["surface_points"]
     config_json = _planning_config_json(ctx, "frontiers", "esdf", "tasks", "robot", "sensor", "recon_tasks",
                                         *_baseline_sections(ctx))
 
@@ -150,9 +152,12 @@ def generate_tasks_stage(ctx, iteration: int, fused: StageOutputs, maps, planner
             from scanfleet.stages.recon_tasks import generate_reconstruction_tasks
             from scanfleet.stages.segment import point_instance_array
 
-            voxels = gaussians.table("occupied_voxels")
+            if source == "incompleteness":  # S of the segmentation (H_occ's voxels with 3DGS on, else the TSDF's surface)
+                voxels, U = segmented.table("surface_points"), None
+            else:
+                voxels = gaussians.table("occupied_voxels")
+                U = voxels["uncertainty"].to_numpy().astype(np.float32)
             S = np.stack([voxels[c].to_numpy() for c in ("x", "y", "z")], axis=1).astype(np.float32)
-            U = voxels["uncertainty"].to_numpy().astype(np.float32)
             instances = point_instance = None
             if source in ("semantic", "incompleteness"):
                 instances = segmented.table("segment_instances")

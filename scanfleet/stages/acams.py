@@ -27,7 +27,9 @@ Our simplifications:
   tasks. Their viewpoints come from the same POI and viewpoint machinery as the paper's Algorithm 1
   (`scanfleet.stages.recon_tasks.reconstruction_tasks`, its candidate rings, visibility and gain), with the
   per-point weight sigma_k = 1 for incomplete points and 0 otherwise instead of the 3DGS uncertainty, so the
-  POIs sit on the open boundaries of incomplete objects;
+  POIs sit on the open boundaries of incomplete objects. The objects and their surface points are the
+  segmentation's (its S: the 3DGS map's occupied voxels when 3DGS runs, the TSDF's surface otherwise), so ACAMS
+  needs no 3DGS map;
 - the modes are scanning roles only: both modes use the same robot model and camera (ACAMS gives explorers a
   higher speed and a longer range than reconstructors; the simulator has one robot model for all robots);
 - synchronous: every robot replans every iteration after L_exec metres, like V1-V6 (ACAMS's task flow replans

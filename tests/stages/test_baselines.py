@@ -268,11 +268,13 @@ def test_ms3dsr_allocation_on_a_grid_assigns_reachable_viewpoints_only():
 # -- in the loop ----------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("name", ["ACAMS", "MS3DSR"])
-def test_each_baseline_runs_in_the_loop_on_the_tiny_scene(name, tmp_path):
+@pytest.mark.parametrize("name, gaussians", [("ACAMS", False), ("MS3DSR", True)])
+def test_each_baseline_runs_in_the_loop_on_the_tiny_scene(name, gaussians, tmp_path):
+    """Neither baseline needs the 3DGS map: ACAMS runs without it (its objects' surface is then the TSDF's)."""
     from scanfleet.pipeline import run_reconstruction
 
-    cfg = build_config("smoke", overrides={"variant": name, "scene": "tiny", "capture.view_budget": 30})
+    cfg = build_config("smoke", overrides={"variant": name, "scene": "tiny", "capture.view_budget": 30,
+                                           "gaussians.enabled": gaussians})
     assert cfg.variant == name and cfg.paths.trajectory_backend == "polyline" and cfg.tasks.use_pitch
     summary = run_reconstruction(cfg, tmp_path, progress=False)
     assert summary.iterations >= 2 and 0 < summary.metrics["views"] <= 30 and summary.metrics["coverage"] > 0.3
