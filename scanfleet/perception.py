@@ -332,31 +332,48 @@ def test_viewpoints(scene, n_views: int, seed: int, camera_height: float, footpr
     return np.column_stack([xy, np.full(len(xy), scene.floor_z + camera_height), yaw, pitch])
 
 
-def novel_view_metrics(ctx, gmap) -> tuple[list, list]:
-    """PSNR and SSIM of the 3DGS map on the held-out test views; returns (metrics, [(rendered, truth) images])."""
+def held_out_truth(scene, config, renderer=None) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The run's held-out test views (n, 5) and the simulator's RGB images of them ((H, W, 3) float in [0, 1])."""
+    from scanfleet.datasets.renderer import Renderer
+    from scanfleet.geometry import viewpoint_to_pose
+
+    views = test_viewpoints(scene, config.metrics.n_test_views, config.seed, config.robot.camera_height,
+                            config.robot.footprint_radius)
+    renderer = renderer or Renderer(scene)
+    intr = config.sensor.intrinsics()
+    truths = [renderer.render(viewpoint_to_pose(*vp), intr, max_range=config.sensor.max_range,
+                              min_range=config.sensor.min_range).rgb.astype(np.float32) / 255 for vp in views]
+    return views, truths
+
+
+def render_quality(gmap, views: np.ndarray, truths: list[np.ndarray], config) -> tuple[list[float], list[float], list]:
+    """PSNR (dB) and SSIM of the map rendered at each view (n, 5) against its truth image; also the (rendered, truth) pairs."""
     import torch
 
     from scanfleet.geometry import viewpoint_to_pose, world_to_camera
-    from scanfleet.metrics import Metric
     from scanfleet.stages.gaussians.quality import psnr, ssim
 
-    cfg = ctx.config
-    views = test_viewpoints(ctx.scene, cfg.metrics.n_test_views, cfg.seed, cfg.robot.camera_height, cfg.robot.footprint_radius)
-    renderer = ctx.capture.source.renderer
-    intr = cfg.sensor.intrinsics()
+    intr = config.sensor.intrinsics()
     psnrs, ssims, pairs = [], [], []
-    torch.set_num_threads(cfg.gaussians.threads)
-    for vp in views:
-        pose = viewpoint_to_pose(*vp)
-        truth = renderer.render(pose, intr, max_range=cfg.sensor.max_range, min_range=cfg.sensor.min_range).rgb.astype(np.float32) / 255
+    torch.set_num_threads(config.gaussians.threads)
+    for vp, truth in zip(views, truths):
         with torch.no_grad():
-            rgb, _, _, _ = gmap.render(torch.as_tensor(world_to_camera(pose), dtype=torch.float32),
+            rgb, _, _, _ = gmap.render(torch.as_tensor(world_to_camera(viewpoint_to_pose(*vp)), dtype=torch.float32),
                                        torch.as_tensor(intr.matrix, dtype=torch.float32), intr.width, intr.height,
-                                       backend=cfg.gaussians.backend, near=cfg.gaussians.near, far=cfg.gaussians.far)
+                                       backend=config.gaussians.backend, near=config.gaussians.near, far=config.gaussians.far)
         image = rgb.clamp(0, 1).cpu().numpy()
         psnrs.append(psnr(image, truth))
         ssims.append(ssim(image, truth))
         pairs.append((image, truth))
+    return psnrs, ssims, pairs
+
+
+def novel_view_metrics(ctx, gmap) -> tuple[list, list]:
+    """PSNR and SSIM of the 3DGS map on the held-out test views; returns (metrics, [(rendered, truth) images])."""
+    from scanfleet.metrics import Metric
+
+    views, truths = held_out_truth(ctx.scene, ctx.config, ctx.capture.source.renderer)
+    psnrs, ssims, pairs = render_quality(gmap, views, truths, ctx.config)
     metrics = [
         Metric("psnr_db", float(np.mean(psnrs)) if psnrs else float("nan"), "dB",
                f"mean PSNR of the 3DGS map on {len(psnrs)} held-out views (seeded random free-space poses)"),

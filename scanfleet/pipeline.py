@@ -417,7 +417,12 @@ def _initial_robots(ctx: RunContext) -> pa.Table:
                 first.setdefault(f.robot, pose_to_viewpoint(f.pose))
         starts = np.stack([first[r] for r in sorted(first)])
     n = len(starts)
-    return robots_table(starts, np.zeros(n), np.zeros(n))
+    robots = robots_table(starts, np.zeros(n), np.zeros(n))
+    spin = capture.views(0) if hasattr(capture, "start_viewpoints") else None
+    if spin is not None and spin.num_rows:
+        # the planner starts where the start spin ended: its last yaw, its clock (views stay in time order)
+        robots = _recorded_robots(robots, spin)
+    return robots
 
 
 def _recorded_robots(robots: pa.Table, views: pa.Table) -> pa.Table:

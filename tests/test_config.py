@@ -58,3 +58,11 @@ def test_round_trip_through_dict_and_file(tmp_path):
     bad.write_text("{not json")
     with pytest.raises(ConfigError, match="could not be parsed"):
         build_config("default", str(bad))
+
+
+def test_tuple_fields_accept_comma_lists_with_or_without_brackets():
+    from scanfleet.config import RunConfig, apply_overrides
+
+    for text in ("-20,0", "[-20, 0]", "(-20,0)"):
+        config = apply_overrides(RunConfig(), {"capture.sweep_pitches_deg": text})
+        assert config.capture.sweep_pitches_deg == (-20.0, 0.0)

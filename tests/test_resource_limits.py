@@ -159,7 +159,8 @@ def test_pipeline_stops_at_the_cap_and_earlier_iterations_stay_readable(tmp_path
     import scanfleet.pipeline as pipeline
     from scanfleet.store import RunStore
 
-    cfg = build_config("smoke", overrides={"capture.view_budget": 36, "tsdf.block_count": 100})
+    # one start view per robot, so that iteration 0 stays under the cap and iteration 1 crosses it
+    cfg = build_config("smoke", overrides={"capture.view_budget": 36, "tsdf.block_count": 100, "capture.initial_spin_views": 1})
     cap = 2000 * tsdf_block_bytes(cfg.tsdf)  # iteration 0 grows the map to 864 blocks; the step to 1,728 needs 2,592 at once
 
     class CappedTsdfMap(TsdfMap):

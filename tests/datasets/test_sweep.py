@@ -19,7 +19,7 @@ def _pitch_deg(poses: np.ndarray) -> np.ndarray:
 
 def test_sweep_takes_every_pitch_at_every_yaw():
     scene = load_scene("studio")
-    level = sweep_trajectory(scene, 2, CaptureConfig(view_budget=10_000), RobotConfig())
+    level = sweep_trajectory(scene, 2, CaptureConfig(view_budget=10_000, sweep_pitches_deg=(0.0,)), RobotConfig())
     pitched = sweep_trajectory(scene, 2, CaptureConfig(view_budget=10_000, sweep_pitches_deg=(-20.0, 0.0)), RobotConfig())
     assert len(pitched.poses) == 2 * len(level.poses)
     np.testing.assert_allclose(_pitch_deg(level.poses), 0.0, atol=1e-6)

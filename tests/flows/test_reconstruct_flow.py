@@ -86,14 +86,22 @@ def test_missing_trajectory_option_is_a_config_error():
 
 
 def test_changing_the_gaussian_training_recomputes_only_the_gaussian_branch(tmp_path):
-    base = build_config("smoke", overrides={"capture.view_budget": 40})  # past 30 frames, so a pruning pass runs
+    # V1's planner reads only the occupancy grid; past 30 frames, so a pruning pass runs
+    base = build_config("smoke", overrides={"capture.view_budget": 40, "variant": "V1"})
     run_reconstruction(base, tmp_path, progress=False)
-    changed = build_config("smoke", overrides={"capture.view_budget": 40, "gaussians.steps": 10})
+    changed = build_config("smoke", overrides={"capture.view_budget": 40, "variant": "V1", "gaussians.steps": 10})
     second = run_reconstruction(changed, tmp_path, progress=False)
     rows = [r for r in _timings(second.run_dir) if not r["stage"].startswith("T_")]
-    # S for the segmentation is H_occ, which the 3DGS map's losses fill; the planner reads only the occupancy grid
+    # S for the segmentation is H_occ, which the 3DGS map's losses fill
     assert {r["stage"] for r in rows if r["cache_hit"]} == {"ingest", "update_tsdf", "generate_tasks", "cluster", "plan_paths"}
     assert {r["stage"] for r in rows if not r["cache_hit"]} == {"update_gaussians", "prune", "segment"}
+    # V6's reconstruction tasks read the surface uncertainty U_gs, so its planner follows the 3DGS map
+    v6 = build_config("smoke", overrides={"capture.view_budget": 40, "variant": "V6", "gaussians.steps": 10})
+    run_reconstruction(v6, tmp_path, progress=False)
+    v6_changed = build_config("smoke", overrides={"capture.view_budget": 40, "variant": "V6", "gaussians.steps": 12})
+    third = run_reconstruction(v6_changed, tmp_path, progress=False)
+    rows = [r for r in _timings(third.run_dir) if not r["stage"].startswith("T_")]
+    assert {r["stage"] for r in rows if r["cache_hit"]} == {"ingest", "update_tsdf"}
 
 
 def test_full_method_v6_smoke_run_makes_reconstruction_tasks_modes_and_smooth_paths(tmp_path):

@@ -140,7 +140,9 @@ def test_replay_bag_notebook_records_a_run_and_compares_paths(smoke_runs, tmp_pa
 
     bag = next((tmp_path / "replays" / "bags").glob("*.bag"))
     errors = planned_vs_recorded(Run(out, planned), bag_trajectories(bag))
-    assert len(errors) and errors.path_error_m.max() < 1e-6 and errors.error_m.max() < 0.05
+    # the bag's odometry interpolates linearly between frames 0.4 s apart, so on the curved B-spline of V6 it cuts
+    # the chords: millimetres off the planned path
+    assert len(errors) and errors.path_error_m.max() < 0.01 and errors.error_m.max() < 0.05
 
 
 def test_replay_bag_notebook_on_a_bag_alone(smoke_runs, tmp_path):
