@@ -823,6 +823,10 @@ class BsplineConfig:
     """L-BFGS-B iterations per spline (on the apartment, 30 and 120 give trajectories within 1 % in length and time)."""
     max_time_scale: float = 4.0
     """Time is reallocated (the leg slowed down) up to this factor until the velocity and acceleration limits hold."""
+    retime: bool = False
+    """Re-time the fitted spline by the fastest velocity profile along it (v_max, tangential and lateral a_max)
+    instead of the uniform stretch of its knots: faster robots (apartment path 97 -> 113 m in 600 views), not yet
+    better maps on the one seed tried (recall 0.77 -> 0.74), so off by default."""
 
     def validate(self) -> None:
         _require(0.05 <= self.knot_spacing <= 2.0, "bspline.knot_spacing must be in [0.05, 2] m")

@@ -321,7 +321,44 @@ def fit_spline(points: np.ndarray, waypoint_s: np.ndarray, durations: np.ndarray
         return None, report
     xy[0], xy[-1] = points[0], points[-1]
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
-    return MotionProfile(check * h * scale, xy, s, t_knots[1:] * scale, "bspline"), report
+    times, events = check * h * scale, t_knots[1:] * scale
+    if bcfg.retime:
+        new_times = retime_path(xy, s, v_max, a_max)
+        events = np.interp(np.interp(events, times, s), s, new_times)
+        report.time_scale = float(new_times[-1] / max(total, 1e-9))
+        times = new_times
+    return MotionProfile(times, xy, s, events, "bspline"), report
+
+
+def retime_path(xy: np.ndarray, s: np.ndarray, v_max: float, a_max: float, window: float = 0.1) -> np.ndarray:
+    """Times (S,) s along a path (S, 2) m with arc lengths s (S,) m: the fastest rest-to-rest motion under v_max (m/s),
+    |tangential acceleration| <= a_max and lateral acceleration v^2 kappa <= a_max (m/s^2).
+
+    The classic path-velocity split, written here because no library we use does it: the curvature kappa is the
+    heading change over `window` m of path; a forward and a backward pass bound v^2 by v^2 +- 2 a_max ds. The uniform
+    stretch of the spline's knots slows a whole leg for one tight spot (apartment: 0.33 against the polyline's 0.46 m/s).
+    """
+    n = len(s)
+    if n < 2 or s[-1] <= 1e-9:
+        return np.zeros(n)
+    heading = np.unwrap(np.arctan2(np.diff(xy[:, 1]), np.diff(xy[:, 0])))
+    heading = np.concatenate([heading[:1], heading])  # one per point
+    lo = np.searchsorted(s, s - 0.5 * window, side="left")
+    hi = np.minimum(np.searchsorted(s, s + 0.5 * window, side="right") - 1, n - 1)
+    kappa = np.abs(heading[hi] - heading[lo]) / np.maximum(s[hi] - s[lo], 1e-6)
+    v2 = np.minimum(v_max ** 2, a_max / np.maximum(kappa, 1e-9))
+    v2[0] = v2[-1] = 0.0
+    ds = np.diff(s)
+    for i in range(1, n):  # accelerate
+        v2[i] = min(v2[i], v2[i - 1] + 2.0 * a_max * ds[i - 1])
+    for i in range(n - 2, -1, -1):  # brake
+        v2[i] = min(v2[i], v2[i + 1] + 2.0 * a_max * ds[i])
+    v = np.sqrt(np.maximum(v2, 0.0))
+    mean_v = 0.5 * (v[1:] + v[:-1])
+    dt = np.zeros(n - 1)
+    moving = mean_v > 1e-9
+    dt[moving] = ds[moving] / mean_v[moving]
+    return np.concatenate([[0.0], np.cumsum(dt)])
 
 
 def optimise_leg(points: np.ndarray, esdf: Esdf, model: RobotModel, bcfg: BsplineConfig) -> tuple[MotionProfile | None, SplineReport]:

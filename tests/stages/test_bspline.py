@@ -234,3 +234,36 @@ def test_backend_reports_polyline_fallbacks_without_crashing(caplog):
     finally:
         bs.bspline_trajectory = original
     assert "1 of 2 legs fell back" in caplog.text
+
+
+def test_retimed_spline_keeps_its_path_and_limits_and_is_faster():
+    from dataclasses import replace
+
+    from scanfleet.stages.bspline import retime_path
+
+    # a straight 4 m path: the trapezoid, 4 / 0.5 + 0.5 / 0.5 = 9 s (1 s of the way to accelerate and to brake)
+    s = np.linspace(0.0, 4.0, 801)
+    xy = np.stack([s, np.zeros_like(s)], axis=1)
+    times = retime_path(xy, s, 0.5, 0.5)
+    assert times[-1] == pytest.approx(9.0, rel=1e-2)
+    states, start, esdf = corridor_with_a_turn()
+    path = np.array([[1.0, 1.0], [1.0, 5.5], [5.0, 5.5]])
+    stretched, _ = optimise_leg(path, esdf, MODEL, BsplineConfig())
+    bcfg = replace(BsplineConfig(), retime=True)
+    retimed, report = optimise_leg(path, esdf, MODEL, bcfg)
+    assert retimed is not None and retimed.duration < stretched.duration
+    np.testing.assert_allclose(retimed.xy, stretched.xy)  # the same geometry, only the timing changes
+    dt = np.diff(retimed.times)
+    v = np.diff(retimed.xy, axis=0) / dt[:, None]
+    speed = np.linalg.norm(v, axis=1)
+    assert speed.max() <= bcfg.v_max * 1.001
+    tangential = np.diff(speed) / (0.5 * (dt[1:] + dt[:-1]))
+    assert np.abs(tangential).max() <= bcfg.a_max * 1.1
+    # round the corner the lateral acceleration v * dheading/dt stays near a_max (the profile reads the curvature
+    # over 0.1 m of path, the samples here are 2.5 cm apart)
+    moving = speed > 0.05
+    heading = np.unwrap(np.arctan2(v[moving, 1], v[moving, 0]))
+    t_mid = 0.5 * (retimed.times[1:] + retimed.times[:-1])[moving]
+    lateral = speed[moving][1:] * np.abs(np.diff(heading)) / np.diff(t_mid)
+    assert np.percentile(lateral, 95) <= bcfg.a_max * 1.5
+    assert report.min_clearance >= ROBOT.footprint_radius
