@@ -408,8 +408,9 @@ def _initial_robots(ctx: RunContext) -> pa.Table:
     from scanfleet.geometry import pose_to_viewpoint
 
     capture = ctx.capture
+    spin = None
     if hasattr(capture, "start_viewpoints"):
-        starts = capture.start_viewpoints
+        starts, spin = capture.start_viewpoints, capture.views(0)
     else:
         first: dict[int, np.ndarray] = {}
         for group in capture.groups:
@@ -418,7 +419,6 @@ def _initial_robots(ctx: RunContext) -> pa.Table:
         starts = np.stack([first[r] for r in sorted(first)])
     n = len(starts)
     robots = robots_table(starts, np.zeros(n), np.zeros(n))
-    spin = capture.views(0) if hasattr(capture, "start_viewpoints") else None
     if spin is not None and spin.num_rows:
         # the planner starts where the start spin ended: its last yaw, its clock (views stay in time order)
         robots = _recorded_robots(robots, spin)

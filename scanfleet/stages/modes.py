@@ -117,7 +117,7 @@ def assign_modes(exploration_tasks: pa.Table | None, reconstruction_tasks: pa.Ta
     rank[rank_order] = np.arange(n_robots)
     n_explore = exploring_robot_count(n_exp, n_rec, int(active.sum()), cfg.min_robots_per_mode)
     # a robot reaching tasks of one kind only takes that mode; the others fill the rest of the split by rank
-    forced_exp, forced_rec = active & reach_exp & ~reach_rec, active & reach_rec & ~reach_exp
+    forced_exp = active & reach_exp & ~reach_rec
     flexible = active & reach_exp & reach_rec
     n_free_explore = int(np.clip(n_explore - forced_exp.sum(), 0, flexible.sum()))
     flexible_rank = np.empty(n_robots, np.int64)
