@@ -59,10 +59,10 @@ def build_run_config(scene, robots, preset, seed, set_, config_file, trajectory=
 
 
 @app.command()
-def scenes(export: Optional[str] = typer.Option(None, "--export", help="write this scene's ground-truth mesh and instance table"),
+def scenes(export: Optional[str] = typer.Option(None, "--export", help="write this scene's ground-truth meshes (whole and observable) and instance table"),
            out: Path = typer.Option(Path("."), "--out", help="folder for --export"),
            seed: int = typer.Option(0, "--seed")) -> None:
-    """List the built-in scenes, or export one's ground truth (mesh PLY and instances Parquet)."""
+    """List the built-in scenes, or export one's ground truth (whole and observable mesh PLY, instances Parquet)."""
     _setup_logging(False)
     try:
         from scanfleet.datasets.scenes import list_scenes, load_scene
@@ -75,6 +75,12 @@ def scenes(export: Optional[str] = typer.Option(None, "--export", help="write th
             scene.export_mesh(out / f"{scene.name}_gt.ply")
             pq.write_table(scene.instances_table(), out / f"{scene.name}_instances.parquet")
             typer.echo(f"wrote {out / (scene.name + '_gt.ply')} and {out / (scene.name + '_instances.parquet')}")
+            from scanfleet.config import build_config
+            from scanfleet.evaluation.observable import ObservableSettings, export_observable
+
+            observable_paths = export_observable(scene, out, ObservableSettings.from_config(build_config("default")))
+            typer.echo(f"wrote {observable_paths[0]} (the faces a robot can observe, default robot and sensor) "
+                       f"and {observable_paths[1]}")
             return
         for name in list_scenes():
             scene = load_scene(name, seed=seed)

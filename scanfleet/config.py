@@ -962,15 +962,22 @@ class LimitsConfig:
 class MetricsConfig:
     """Geometry metrics between the reconstructed TSDF mesh and the ground truth."""
 
-    n_samples: int = 200_000
-    """Points sampled uniformly by area from each mesh."""
+    samples_per_m2: float = 1000.0
+    """Surface samples per m^2 on each mesh (by area) for accuracy, completion and recall; distances are exact
+    point-to-triangle, so the density sets the statistic's noise, not a floor under it (about 3 cm apart at 1000)."""
     recall_threshold: float = 0.05
     """Distance in metres under which a ground-truth point counts as recalled."""
-    n_test_views: int = 20
-    """Held-out views for PSNR/SSIM of the 3DGS map: seeded random free-space poses of the scene (fixed per scene and seed)."""
+    n_test_views: int = 100
+    """Held-out views for PSNR/SSIM of the 3DGS map: seeded random free-space poses, sampled once per scene and
+    cached with it (`scanfleet.evaluation.views`), never ingested."""
+    observable_station_spacing: float = 0.5
+    """Spacing in metres of the camera stations on the reachable floor from which the observable ground truth is
+    ray-cast (`scanfleet.evaluation.observable`)."""
 
     def validate(self) -> None:
-        _require(self.n_samples >= 100, "metrics.n_samples must be at least 100")
+        _require(self.samples_per_m2 > 0, "metrics.samples_per_m2 must be positive")
+        _require(self.n_test_views >= 0, "metrics.n_test_views must not be negative")
+        _require(self.observable_station_spacing > 0, "metrics.observable_station_spacing must be positive")
         _require(self.recall_threshold > 0, "metrics.recall_threshold must be positive")
 
 
@@ -1060,7 +1067,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         "capture.sweep_spacing": 1.5,
         "tsdf.voxel_size": 0.05,
         "tsdf.block_count": 4000,
-        "metrics.n_samples": 20_000,
+        "metrics.samples_per_m2": 200.0,
+        "metrics.n_test_views": 20,
+        "metrics.observable_station_spacing": 1.0,
     },
     "default": {},
     "paper": {
@@ -1069,7 +1078,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "capture.view_budget": 600,
         "tsdf.voxel_size": 0.02,
         "tsdf.block_count": 80000,
-        "metrics.n_samples": 500_000,
+        "metrics.samples_per_m2": 2000.0,
     },
 }
 

@@ -319,26 +319,13 @@ def prune_stage(ctx, iteration: int, updated: StageOutputs, fused: StageOutputs,
     return out
 
 
-def test_viewpoints(scene, n_views: int, seed: int, camera_height: float, footprint: float) -> np.ndarray:
-    """(n, 5) held-out views: seeded random poses on the scene's free floor (at least 0.4 m from obstacles), camera height,
-    random yaw, pitch in -20..+10 degrees. A fixed set per scene and seed, never taken by the robots."""
-    walk, origin = scene.traversable_map(0.05, footprint + 0.2)
-    cells = np.argwhere(walk)
-    rng = np.random.default_rng([seed, 7919])
-    pick = cells[rng.choice(len(cells), size=min(n_views, len(cells)), replace=False)]
-    xy = origin + (pick + 0.5) * 0.05
-    yaw = rng.uniform(-np.pi, np.pi, len(xy))
-    pitch = np.radians(rng.uniform(-20, 10, len(xy)))
-    return np.column_stack([xy, np.full(len(xy), scene.floor_z + camera_height), yaw, pitch])
-
-
 def held_out_truth(scene, config, renderer=None) -> tuple[np.ndarray, list[np.ndarray]]:
     """The run's held-out test views (n, 5) and the simulator's RGB images of them ((H, W, 3) float in [0, 1])."""
     from scanfleet.datasets.renderer import Renderer
+    from scanfleet.evaluation.views import config_held_out_views
     from scanfleet.geometry import viewpoint_to_pose
 
-    views = test_viewpoints(scene, config.metrics.n_test_views, config.seed, config.robot.camera_height,
-                            config.robot.footprint_radius)
+    views = config_held_out_views(scene, config)
     renderer = renderer or Renderer(scene)
     intr = config.sensor.intrinsics()
     truths = [renderer.render(viewpoint_to_pose(*vp), intr, max_range=config.sensor.max_range,
@@ -369,18 +356,10 @@ def render_quality(gmap, views: np.ndarray, truths: list[np.ndarray], config) ->
 
 
 def novel_view_metrics(ctx, gmap) -> tuple[list, list]:
-    """PSNR and SSIM of the 3DGS map on the held-out test views; returns (metrics, [(rendered, truth) images])."""
-    from scanfleet.metrics import Metric
+    """PSNR and SSIM (whole images and the observable surface) of the 3DGS map on the scene's held-out views."""
+    from scanfleet.evaluation.views import novel_view_metrics as held_out_metrics
 
-    views, truths = held_out_truth(ctx.scene, ctx.config, ctx.capture.source.renderer)
-    psnrs, ssims, pairs = render_quality(gmap, views, truths, ctx.config)
-    metrics = [
-        Metric("psnr_db", float(np.mean(psnrs)) if psnrs else float("nan"), "dB",
-               f"mean PSNR of the 3DGS map on {len(psnrs)} held-out views (seeded random free-space poses)"),
-        Metric("ssim", float(np.mean(ssims)) if ssims else float("nan"), "ratio", "mean SSIM on the same views"),
-        Metric("gaussians", len(gmap), "count", "Gaussians in the final map"),
-    ]
-    return metrics, pairs
+    return held_out_metrics(gmap, ctx.scene, ctx.config, ctx.capture.source.renderer)
 
 
 def save_view_pairs(pairs: list, folder, limit: int = 4) -> None:

@@ -450,7 +450,7 @@ def finalize_run(ctx: RunContext, maps: MapState, views: int, iterations: int) -
     """Extract the TSDF mesh, compute the metrics (geometry against the ground truth, coverage, planning), draw the maps."""
     import open3d as o3d
 
-    from scanfleet.metrics import Metric, geometry_metrics, metrics_dict, metrics_table, sample_mesh_points
+    from scanfleet.metrics import Metric, metrics_dict, metrics_table
     from scanfleet.plots import save_occupancy_topdown, save_run_topdown
 
     cfg = ctx.config
@@ -463,9 +463,9 @@ def finalize_run(ctx: RunContext, maps: MapState, views: int, iterations: int) -
     ctx.store.write_final_table("occupancy_cells", maps.occupancy.to_table())
     metrics = []
     if ctx.scene is not None:  # a replay without a ground-truth scene has no geometry metrics
-        rec_points = sample_mesh_points(mesh, cfg.metrics.n_samples, cfg.seed)
-        gt_points = ctx.scene.sample_surface_points(cfg.metrics.n_samples, seed=cfg.seed)
-        metrics += geometry_metrics(rec_points, gt_points, cfg.metrics.recall_threshold)
+        from scanfleet.evaluation.geometry import geometry_against_scene
+
+        metrics += geometry_against_scene(mesh, ctx.scene, cfg)
     counts = maps.occupancy.counts()
     metrics += [
         Metric("views", views, "count", "views captured over all robots"),

@@ -68,9 +68,16 @@ def ssim_map(img: torch.Tensor, ref: torch.Tensor, window: int = 11, sigma: floa
     return s[0].mean(dim=0)
 
 
-def ssim(img, ref) -> float:
-    """Mean SSIM of img against ref ((H, W, C) or (H, W), [0, 1] floats or uint8)."""
+def ssim(img, ref, mask=None) -> float:
+    """Mean SSIM of img against ref ((H, W, C) or (H, W), [0, 1] floats or uint8), over the (H, W) bool mask if given
+    (the SSIM map is computed on the whole image, then averaged over the masked pixels; NaN for an empty mask)."""
     a, b = _as_float_image(img).detach(), _as_float_image(ref).detach()
     if a.shape != b.shape:
         raise ValueError(f"ssim: shapes differ, {tuple(a.shape)} vs {tuple(b.shape)}")
-    return float(ssim_map(a, b.to(a.dtype)).mean())
+    s = ssim_map(a, b.to(a.dtype))
+    if mask is None:
+        return float(s.mean())
+    m = torch.as_tensor(np.asarray(mask) if isinstance(mask, np.ndarray) else mask, dtype=torch.bool)
+    if tuple(m.shape) != tuple(s.shape):
+        raise ValueError(f"ssim: mask shape {tuple(m.shape)} differs from the image's {tuple(s.shape)}")
+    return float(s[m].mean()) if bool(m.any()) else float("nan")

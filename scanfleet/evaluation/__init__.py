@@ -1,0 +1,1 @@
+"""Evaluation against a scene's ground truth: the observable surface, held-out views, quality against views."""

@@ -1,0 +1,105 @@
+"""Observable ground truth, held-out views and the run metrics built on them (smoke scene, coarse stations)."""
+
+import numpy as np
+import pytest
+
+from scanfleet.config import build_config
+from scanfleet.datasets.scenes import box_room, load_scene
+from scanfleet.evaluation.observable import (ObservableSettings, compute_observable, observable_ground_truth,
+                                             reachable_stations)
+from scanfleet.evaluation.views import config_held_out_views, held_out_views, nearest_training_distance
+
+COARSE = ObservableSettings(station_spacing=1.0)
+
+
+def test_every_face_of_an_empty_room_is_observable():
+    room = box_room(4.0, 3.0)
+    observable = compute_observable(room, COARSE, progress=False)
+    assert observable.face_observable.all()
+    assert len(observable.stations) >= 6
+
+
+def test_observable_ground_truth_culls_hidden_faces_and_is_cached(tmp_path):
+    scene = load_scene("tiny")
+    first = observable_ground_truth(scene, COARSE, folder=tmp_path, progress=False)
+    assert 0.5 < first.observable_fraction < 1.0  # tops of tall furniture, backs behind things
+    cached = list(tmp_path.glob("observable-tiny-*.npz"))
+    assert len(cached) == 1 and cached[0].with_suffix(".png").is_file()  # the top-down picture of what is culled
+    again = observable_ground_truth(scene, COARSE, folder=tmp_path, progress=False)
+    assert np.array_equal(first.face_observable, again.face_observable) and again.key == first.key
+    short = observable_ground_truth(scene, ObservableSettings(station_spacing=1.0, max_range=1.0), folder=tmp_path,
+                                    progress=False)
+    assert short.key != first.key and short.face_observable.sum() < first.face_observable.sum()
+    assert not (short.face_observable & ~first.face_observable).any()  # a shorter range sees a subset
+
+
+def test_stations_stand_on_the_reachable_floor_at_camera_height():
+    scene = load_scene("tiny")
+    stations = reachable_stations(scene, COARSE)
+    walk, origin = scene.traversable_map(0.05, COARSE.footprint_radius)
+    cells = np.floor((stations[:, :2] - origin) / 0.05).astype(int)
+    assert walk[cells[:, 0], cells[:, 1]].all()
+    assert np.allclose(stations[:, 2], scene.floor_z + COARSE.camera_height)
+
+
+def test_held_out_views_are_fixed_per_scene(tmp_path):
+    scene = load_scene("tiny")
+    config = build_config("default", overrides={"scene": "tiny"})
+    assert config.metrics.n_test_views >= 100
+    views = held_out_views(scene, 100, 1.0, 0.2, folder=tmp_path)
+    assert views.shape == (100, 5)
+    assert np.array_equal(views, held_out_views(scene, 100, 1.0, 0.2, folder=tmp_path))  # read back from the cache
+    assert np.array_equal(views, held_out_views(scene, 100, 1.0, 0.2, folder=tmp_path / "elsewhere"))  # resampled: same
+    assert np.array_equal(config_held_out_views(scene, config), config_held_out_views(
+        scene, build_config("default", overrides={"scene": "tiny", "seed": 5})))  # the run's seed plays no part
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    from scanfleet.pipeline import run_reconstruction
+
+    config = build_config("smoke", overrides={"gaussians.enabled": False})
+    return config, run_reconstruction(config, tmp_path_factory.mktemp("runs"), progress=False)
+
+
+def test_held_out_views_are_never_trained_on(smoke_run, caplog):
+    from scanfleet.inspect import Run
+
+    config, summary = smoke_run
+    run = Run(summary.run_dir.parent, summary.run_id)
+    trained = np.concatenate([np.stack([run.store.outputs(it, "ingest").table("viewpoints")[c].to_numpy()
+                                        for c in ("x", "y", "z", "yaw", "pitch")], axis=1)
+                              for it in range(summary.iterations)])
+    views = config_held_out_views(load_scene(config.scene), config)
+    distance = nearest_training_distance(views, trained)
+    same_pose = [(np.abs(trained - v).max(axis=1) < 1e-6).any() for v in views]
+    assert not any(same_pose)
+    print(f"held-out views: nearest training pose {distance.min():.3f} m (median {np.median(distance):.2f} m) "
+          f"over {len(views)} views and {len(trained)} training views")
+    assert np.isfinite(distance).all()
+
+
+def test_a_run_reports_exact_and_observable_metrics(smoke_run):
+    _, summary = smoke_run
+    m = summary.metrics
+    for key in ("accuracy_cm", "accuracy_median_cm", "completion_cm", "recall", "precision", "recall_observable",
+                "accuracy_observable_cm", "completion_observable_cm", "observable_area_share", "samples_per_m2"):
+        assert key in m, key
+    assert m["samples_per_m2"] == 200.0
+    assert 0.5 < m["observable_area_share"] < 1.0
+    assert m["recall_observable"] >= m["recall"]  # the culled faces are ones the robots cannot see
+    assert m["accuracy_cm"] < 2.5  # exact distances at the smoke 5 cm TSDF
+
+
+def test_scenes_export_writes_both_meshes(tmp_path):
+    import open3d as o3d
+    from typer.testing import CliRunner
+
+    from scanfleet.cli import app
+
+    result = CliRunner().invoke(app, ["scenes", "--export", "tiny", "--out", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    full = o3d.io.read_triangle_mesh(str(tmp_path / "tiny_gt.ply"))
+    observable = o3d.io.read_triangle_mesh(str(tmp_path / "tiny_gt_observable.ply"))
+    assert 0 < len(observable.triangles) < len(full.triangles)
+    assert (tmp_path / "tiny_observable_topdown.png").is_file()
