@@ -103,3 +103,28 @@ def test_scenes_export_writes_both_meshes(tmp_path):
     observable = o3d.io.read_triangle_mesh(str(tmp_path / "tiny_gt_observable.ply"))
     assert 0 < len(observable.triangles) < len(full.triangles)
     assert (tmp_path / "tiny_observable_topdown.png").is_file()
+
+
+def test_quality_curve_from_stored_iterations_is_cached(smoke_run):
+    from scanfleet.evaluation.curves import CURVE_COLUMNS, quality_curve
+
+    _, summary = smoke_run
+    curve = quality_curve(summary.run_dir.parent, summary.run_id, every_views=10)
+    assert tuple(curve.column_names) == CURVE_COLUMNS
+    frame = curve.to_pandas()
+    assert list(frame["views"]) == sorted(frame["views"]) and frame["views"].iloc[-1] == summary.metrics["views"]
+    assert frame["recall_observable"].iloc[-1] == pytest.approx(summary.metrics["recall_observable"], abs=1e-9)
+    assert frame["psnr_db"].isna().all()  # 3DGS off in this run
+    assert (summary.run_dir / "final" / "quality_curve.parquet").is_file()
+    assert quality_curve(summary.run_dir.parent, summary.run_id, every_views=10).to_pandas().equals(frame)  # NaN-equal
+
+
+def test_curve_arithmetic():
+    from scanfleet.evaluation.curves import area_under_curve, curve_iterations, value_at_views
+
+    assert curve_iterations([8, 40, 40, 40], 50) == [1, 2, 3] and curve_iterations([30, 30], 100) == [1]
+    curve = {"views": [100, 200], "recall_observable": [0.5, 1.0]}
+    assert value_at_views(curve, 150, "recall_observable") == pytest.approx(0.75)
+    assert value_at_views(curve, 400, "recall_observable") == 1.0 and np.isnan(value_at_views(curve, 50, "recall_observable"))
+    # 0 -> 0.5 over 0..100 (area 25), 0.5 -> 1 over 100..200 (75), then 1.0 held to 400 (200): 300 / 400
+    assert area_under_curve(curve, 400) == pytest.approx(0.75)
