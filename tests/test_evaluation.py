@@ -122,7 +122,7 @@ def test_quality_curve_from_stored_iterations_is_cached(smoke_run):
 def test_curve_arithmetic():
     from scanfleet.evaluation.curves import area_under_curve, curve_iterations, value_at_views
 
-    assert curve_iterations([8, 40, 40, 40], 50) == [1, 2, 3] and curve_iterations([30, 30], 100) == [1]
+    assert curve_iterations([8, 40, 40, 40], 50) == [2, 3] and curve_iterations([8, 40, 40, 40], 40) == [1, 2, 3] and curve_iterations([30, 30], 100) == [1]
     curve = {"views": [100, 200], "recall_observable": [0.5, 1.0]}
     assert value_at_views(curve, 150, "recall_observable") == pytest.approx(0.75)
     assert value_at_views(curve, 400, "recall_observable") == 1.0 and np.isnan(value_at_views(curve, 50, "recall_observable"))
