@@ -80,10 +80,10 @@ def test_presets_match_the_issue():
     smoke, default, paper = BENCH_PRESETS["smoke"], BENCH_PRESETS["default"], BENCH_PRESETS["paper"]
     assert (smoke.scenes, smoke.variants, smoke.seeds, smoke.preset, smoke.n_workers) == (("studio", "tiny"), ("V1", "V2"),
                                                                                           (0,), "smoke", 2)
-    assert set(default.scenes) == {"studio", "apartment", "house"} and default.variants is None and len(default.seeds) == 1
+    assert set(default.scenes) == {"studio", "apartment", "house"} and default.variants is None and len(default.seeds) >= 5
     budgets = {r.scene: r.config["capture"]["view_budget"] for r in sweep_runs(paper.scenes, ["V1"], [0], paper.preset,
                                                                                  paper.overrides, paper.scene_overrides)}
-    assert sorted(budgets.values()) == [500, 600, 600] and paper.overrides["robots"] == 4 and len(paper.seeds) >= 3
+    assert sorted(budgets.values()) == [500, 600, 600] and paper.overrides["robots"] == 4 and len(paper.seeds) >= 5
 
 
 def test_aggregate_takes_mean_and_spread_over_seeds_and_markdown_shows_both():
@@ -95,9 +95,10 @@ def test_aggregate_takes_mean_and_spread_over_seeds_and_markdown_shows_both():
     summary = aggregate(per_run)
     assert len(summary) == 1 and summary["n_seeds"].iloc[0] == 3
     assert summary["psnr_db_mean"].iloc[0] == pytest.approx(2.0) and summary["psnr_db_std"].iloc[0] == pytest.approx(1.0)
+    assert summary["psnr_db_ci95"].iloc[0] == pytest.approx(4.302653 / math.sqrt(3), rel=1e-5)  # t(0.975, 2) s / sqrt(n)
     text = bench.summary_markdown("t", {"seeds": [0, 1, 2, 3], "preset": "smoke", "n_workers": 2}, summary, per_run, {}, [],
                                   {"commit": "abc"})
-    assert "2.00 ± 1.00" in text and "`r3`" in text and "status running" in text
+    assert "2.00 ± 2.48" in text and "`r3`" in text and "status running" in text and "observable ground truth" in text
     ours = pd.DataFrame([{**row, "method": "V6", "run_id": f"v6-{row['seed']}"} for row in rows[:3]])
     both = pd.concat([per_run, ours], ignore_index=True)
     text = bench.summary_markdown("t", {"seeds": [0, 1, 2, 3], "preset": "smoke", "n_workers": 2}, aggregate(both), both,
@@ -114,6 +115,25 @@ def test_aggregate_takes_mean_and_spread_over_seeds_and_markdown_shows_both():
     assert "| V1 |" in table_one and "| V6 |" in table_one and "ACAMS" not in table_one and "MS3DSR" not in table_one
     assert "| ACAMS |" in table_two and "| MS3DSR |" in table_two and "| Ours (V6) |" in table_two
     assert "No row for" not in table_two
+
+
+def test_paired_differences_pair_seeds_and_give_t_intervals():
+    rows = [{"scene": "s", "method": m, "seed": seed, "run_id": f"{m}{seed}", "status": "complete", "view_budget": 48,
+             "robots": 2, "capture_source": "planner", "gaussians": True, "psnr_db": base + seed + shift,
+             "recall_observable": 0.5} for seed in range(5) for m, base, shift in (("V1", 20.0, 0.0), ("V6", 20.0, 1.0))]
+    rows[-1]["psnr_db"] += 0.5  # V6 seed 4: +1.5 against V1
+    paired = bench.paired_differences(pd.DataFrame(rows))
+    v6 = paired[(paired["reference"] == "V1") & (paired["method"] == "V6")].iloc[0]
+    diffs = [1.0, 1.0, 1.0, 1.0, 1.5]
+    mean, half, n = bench.t_interval(diffs)
+    assert v6["n_pairs"] == 5 and v6["psnr_db_diff"] == pytest.approx(1.1) and v6["psnr_db_ci95"] == pytest.approx(half)
+    assert half == pytest.approx(2.776445 * pd.Series(diffs).std() / math.sqrt(5), rel=1e-5) and n == 5
+    assert v6["recall_observable_diff"] == 0.0
+    v1 = paired[(paired["reference"] == "V6") & (paired["method"] == "V1")].iloc[0]
+    assert v1["psnr_db_diff"] == pytest.approx(-1.1)
+    text = bench.summary_markdown("t", {"seeds": list(range(5)), "preset": "smoke", "n_workers": 2},
+                                  bench.aggregate(pd.DataFrame(rows)), pd.DataFrame(rows), {}, [], {"commit": "abc"}, paired)
+    assert "### s: against V1" in text and "| V6 | 5 | 1.10 ± " in text
 
 
 def test_a_metric_that_does_not_apply_is_n_a_with_the_reason():
@@ -172,7 +192,7 @@ def smoke_sweep(tmp_path_factory):
     assert run_status(out, complete.run_id) == "complete" and run_status(out, killed.run_id) == "running"
     complete_before = _snapshot(out / complete.run_id)
     start = time.perf_counter()
-    report = run_bench("smoke", out)
+    report = run_bench("smoke", out, results_dir=out / "results")
     return out, report, time.perf_counter() - start, complete_before
 
 
@@ -195,7 +215,8 @@ def test_smoke_sweep_runs_on_two_dask_workers_and_fills_every_column(smoke_sweep
     assert table_one.count("| V1 |") == 2 and table_one.count("| V2 |") == 2 and "n/a" not in table_one
     assert "No row for ACAMS, MS3DSR, V6: not in this sweep" in markdown
     assert "Commit " in markdown and "## Notes" not in markdown
-    for name in ("coverage_vs_views.png", "trajectories_studio.png", "trajectories_tiny.png", "runs.csv", "bench.json"):
+    for name in ("coverage_vs_views.png", "quality_vs_views.png", "quality_vs_views.parquet", "trajectories_studio.png",
+                 "trajectories_tiny.png", "runs.csv", "paired.csv", "bench.json"):
         assert (bench_dir / name).stat().st_size > 0, name
     assert not (bench_dir / "psnr_vs_budget.png").exists()  # one budget per scene: coverage curves only
 
@@ -224,6 +245,26 @@ def test_smoke_sweep_again_reruns_nothing_and_starts_no_cluster(smoke_sweep):
     assert {r["run_id"]: _snapshot(out / r["run_id"]) for r in again["runs"]} == before
     assert time.perf_counter() - start < first_s / 2
     assert Path(again["summary_csv"]).read_text() == summary_before  # the same tables, read back from the store
+
+
+def test_results_cells_are_kept_and_a_sweep_elsewhere_skips_them(smoke_sweep, tmp_path):
+    import shutil
+
+    out, report, _, _ = smoke_sweep
+    cells = sorted((out / "results").rglob("*.csv"))
+    assert len([c for c in cells if not c.name.endswith(".curve.csv")]) == 4
+    assert len([c for c in cells if c.name.endswith(".curve.csv")]) == 4
+    elsewhere = tmp_path / "other-machine"
+    shutil.copytree(out / "results", elsewhere / "results")  # the committed cells, without the run folders
+    again = run_bench("smoke", elsewhere / "runs", results_dir=elsewhere / "results")
+    assert {r["action"] for r in again["runs"]} == {"kept result"}
+    assert not any((elsewhere / "runs").glob("*/manifest.json"))  # nothing was run
+    first = pd.read_csv(report["summary_csv"]).set_index(["scene", "method"])
+    second = pd.read_csv(again["summary_csv"]).set_index(["scene", "method"])
+    for key in ("recall_observable_mean", "psnr_db_mean", "accuracy_observable_cm_mean", "recall_observable_auc_mean"):
+        assert second[key].to_numpy() == pytest.approx(first[key].to_numpy()), key
+    markdown = Path(again["summary_md"]).read_text()
+    assert "## Quality at equal view counts" in markdown and "Recall AUC" in markdown
 
 
 def test_compare_variants_notebook_shows_the_sweeps_summary(smoke_sweep, tmp_path):
