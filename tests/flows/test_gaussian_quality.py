@@ -20,7 +20,9 @@ def _map_after(run_dir, iteration: int):
 
 def test_studio_sweep_psnr_rises_and_reaches_22_db(tmp_path):
     # the default sensor and training settings; the scripted sweep (2 robots, stations 1 m apart, 4 yaws x 2 pitches)
-    config = build_config("default", overrides={"scene": "studio", "robots": 2, "capture.source": "sweep"})
+    # (20 held-out views, not the default 100, to keep the suite's time: the curve renders them at every iteration)
+    config = build_config("default", overrides={"scene": "studio", "robots": 2, "capture.source": "sweep",
+                                                "metrics.n_test_views": 20})
     result = run_reconstruction(config, tmp_path, progress=False)
     metrics = result.metrics
     assert metrics["psnr_db"] >= 22.0, metrics["psnr_db"]

@@ -1,0 +1,86 @@
+"""Does a run depend on the machine's threads or timing? The same config run in fresh processes under different
+thread settings, compared stage by stage.
+
+Run: .venv/bin/python bench/bench_determinism.py [--preset smoke] [--scene studio] [--set key=value ...]
+Runs the config in three subprocesses (A: OMP/MKL/OpenBLAS threads 1 and torch 1; B: the same again, a repeat;
+C: 2 BLAS threads and Open3D on every core, under another process's load if any) with the same seed, then
+compares every stored stage output table (timing columns dropped) in order and prints the first iteration,
+stage and table where two runs differ, and each final metric's largest difference against A.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+
+TIMING_COLUMNS = {"seconds", "wall_s", "time_s_wall"}
+"""Columns that hold measured durations: they differ on every run and carry no result."""
+VARIANTS = {
+    "A": {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"},
+    "B": {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"},
+    "C": {"OMP_NUM_THREADS": "2", "MKL_NUM_THREADS": "2", "OPENBLAS_NUM_THREADS": "2"},
+}
+RUN_SCRIPT = """
+import json, sys
+from scanfleet.config import build_config
+from scanfleet.pipeline import run_reconstruction
+config = build_config(sys.argv[1], overrides=json.loads(sys.argv[2]))
+summary = run_reconstruction(config, sys.argv[3], run_id="run", progress=False)
+print(json.dumps(summary.metrics))
+"""
+
+
+def run_variant(name: str, preset: str, overrides: dict, out: Path) -> dict:
+    env = {**os.environ, **VARIANTS[name]}
+    done = subprocess.run([sys.executable, "-c", RUN_SCRIPT, preset, json.dumps(overrides), str(out / name)], env=env,
+                          capture_output=True, text=True, check=True)
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def first_difference(a: Path, b: Path) -> str | None:
+    """The first (iteration, stage, table) whose content differs between two run folders, or None."""
+    for iteration_dir in sorted(a.glob("iter_*")):
+        for stage_dir in sorted(p for p in iteration_dir.iterdir() if p.is_dir()):
+            for table in sorted(stage_dir.glob("*.parquet")):
+                other = b / iteration_dir.name / stage_dir.name / table.name
+                if not other.is_file():
+                    return f"{iteration_dir.name}/{stage_dir.name}/{table.name} is missing from the second run"
+                x, y = pq.read_table(table), pq.read_table(other)
+                keep = [c for c in x.column_names if c not in TIMING_COLUMNS]
+                if x.column_names != y.column_names or not x.select(keep).equals(y.select(keep)):
+                    return f"{iteration_dir.name}/{stage_dir.name}/{table.name}"
+    return None
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--preset", default="smoke")
+    parser.add_argument("--scene", default="studio")
+    parser.add_argument("--set", action="append", default=[], help="config override key=value")
+    args = parser.parse_args()
+    overrides = {"scene": args.scene, **dict(kv.split("=", 1) for kv in args.set)}
+    with tempfile.TemporaryDirectory(prefix="determinism-") as folder:
+        out = Path(folder)
+        metrics = {name: run_variant(name, args.preset, overrides, out) for name in VARIANTS}
+        for name in ("B", "C"):
+            where = first_difference(out / "A" / "run", out / name / "run")
+            print(f"A vs {name} ({VARIANTS[name]}): " + ("every stored stage output identical" if where is None
+                                                         else f"first difference at {where}"))
+            diffs = {k: abs(metrics[name][k] - v) for k, v in metrics["A"].items()
+                     if k in metrics[name] and np.isfinite(v) and np.isfinite(metrics[name][k])
+                     and not k.startswith("T_") and k not in ("wall_s",)}
+            changed = {k: d for k, d in diffs.items() if d > 0}
+            print(f"  final metrics that differ: {len(changed)} of {len(diffs)}"
+                  + "".join(f"\n    {k}: {metrics['A'][k]:.6g} vs {metrics[name][k]:.6g}" for k in sorted(changed)))
+
+
+if __name__ == "__main__":
+    main()
