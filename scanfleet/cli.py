@@ -262,6 +262,7 @@ def bench(preset: str = typer.Option("smoke", "--preset", help="bench preset: sm
           seeds: Optional[List[int]] = typer.Option(None, "--seed", help="seeds (repeatable)"),
           results: Optional[Path] = typer.Option(Path("bench/results"), "--results",
                                                  help="keep each finished run's row here; skip the cells already here"),
+          oracle: bool = typer.Option(False, "--oracle", help="also run each layout's exhaustive capture (the ceiling)"),
           set_: Optional[List[str]] = SetOpt) -> None:
     """Run scenes x variants x seeds as one Prefect flow on Dask and write the paper's tables and plots."""
     _setup_logging(False)
@@ -270,7 +271,7 @@ def bench(preset: str = typer.Option("smoke", "--preset", help="bench preset: sm
         from scanfleet.flows.bench import run_bench
 
         report = run_bench(preset, out, dask_address, workers, scenes or None, variants or None, seeds or None,
-                           parse_set_options(set_ or []) or None, results_dir=results)
+                           parse_set_options(set_ or []) or None, results_dir=results, oracle=oracle)
     except ScanfleetError as exc:
         _fail(exc)
     for key in ("summary_md", "summary_csv"):

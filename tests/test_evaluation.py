@@ -128,3 +128,23 @@ def test_curve_arithmetic():
     assert value_at_views(curve, 400, "recall_observable") == 1.0 and np.isnan(value_at_views(curve, 50, "recall_observable"))
     # 0 -> 0.5 over 0..100 (area 25), 0.5 -> 1 over 100..200 (75), then 1.0 held to 400 (200): 300 / 400
     assert area_under_curve(curve, 400) == pytest.approx(0.75)
+
+
+def test_oracle_ceiling_is_stored_and_divides_the_bench_values(tmp_path, monkeypatch):
+    import pandas as pd
+
+    from scanfleet.evaluation import oracle
+    from scanfleet.evaluation.bench_report import add_ceiling_columns
+    from scanfleet.flows.bench import sweep_runs
+
+    monkeypatch.setattr(oracle, "ORACLE_STATION_SPACING", 2.0)  # a handful of stations: a quick capture
+    config = build_config("smoke", overrides={"scene": "tiny", "gaussians.enabled": False})
+    scene = load_scene("tiny")
+    assert oracle.stored_ceiling(scene, config) is None
+    ceiling = oracle.oracle_ceiling("tiny", config, tmp_path, progress=False)
+    assert 0.5 < ceiling["recall_observable"] <= 1.0 and ceiling["views"] == len(oracle.oracle_viewpoints(scene, config))
+    assert oracle.stored_ceiling(scene, config) == ceiling  # stored beside the observable ground truth
+    run = sweep_runs(["tiny"], ["V1"], [0], "smoke", overrides={"gaussians.enabled": False})[0]
+    per_run = pd.DataFrame([{"run_id": run.run_id, "status": "complete", "recall_observable": 0.5 * ceiling["recall_observable"]}])
+    assert add_ceiling_columns(per_run, [run])
+    assert per_run.loc[0, "recall_observable_of_ceiling"] == pytest.approx(0.5)

@@ -219,6 +219,36 @@ def add_equal_view_columns(per_run: pd.DataFrame, curves: dict[str, pd.DataFrame
     return equal
 
 
+def add_ceiling_columns(per_run: pd.DataFrame, runs: list) -> bool:
+    """Add `recall_observable_of_ceiling` and `psnr_db_of_ceiling` (the run's value over its scene's stored oracle
+    ceiling, `scanfleet.evaluation.oracle`) and the ceilings themselves to per_run, in place; whether any was found."""
+    from scanfleet.config import config_from_dict
+    from scanfleet.datasets.scenes import load_scene
+    from scanfleet.evaluation.oracle import has_stored_ceilings, stored_ceiling
+
+    found = False
+    by_id = {r.run_id: r for r in runs}
+    scenes: dict[tuple[str, int], Any] = {}
+    for index, row in per_run.iterrows():
+        run = by_id.get(row["run_id"])
+        if run is None or row.get("status") != "complete" or not has_stored_ceilings(run.scene):
+            continue
+        config = config_from_dict(run.config)
+        key = (run.scene, int(config.seed))
+        if key not in scenes:
+            scenes[key] = load_scene(run.scene, seed=config.seed)
+        ceiling = stored_ceiling(scenes[key], config)
+        if ceiling is None:
+            continue
+        found = True
+        for metric in ("recall_observable", "psnr_db"):
+            if metric in ceiling:
+                per_run.loc[index, f"{metric}_ceiling"] = ceiling[metric]
+                value = row.get(metric, math.nan)
+                per_run.loc[index, f"{metric}_of_ceiling"] = float(value) / ceiling[metric] if ceiling[metric] else math.nan
+    return found
+
+
 # -- statistics -------------------------------------------------------------------------------------
 
 
@@ -238,7 +268,7 @@ def t_interval(values) -> tuple[float, float, int]:
 
 def _aggregated_keys(per_run: pd.DataFrame) -> list[str]:
     keys = [c.key for c in METRIC_COLUMNS] + list(EXTRA_METRICS)
-    keys += [k for k in per_run.columns if k.endswith("_at_eq") or k.endswith("_at_budget")]
+    keys += [k for k in per_run.columns if k.endswith(("_at_eq", "_at_budget", "_ceiling", "_of_ceiling"))]
     return list(dict.fromkeys(keys))
 
 
@@ -366,6 +396,17 @@ def _equal_view_table(summary: pd.DataFrame, equal_views: int | None, budget: st
     return _markdown_table(["Method", "seeds"] + [h for _, h, _ in columns], rows)
 
 
+def _ceiling_table(summary: pd.DataFrame) -> str | None:
+    columns = [("recall_observable_ceiling", "ceiling recall", 3), ("recall_observable_of_ceiling", "recall / ceiling", 3),
+               ("psnr_db_ceiling", "ceiling PSNR (dB)", 2), ("psnr_db_of_ceiling", "PSNR / ceiling", 3)]
+    columns = [c for c in columns if f"{c[0]}_mean" in summary and summary[f"{c[0]}_mean"].notna().any()]
+    if not columns or summary.empty:
+        return None
+    rows = [[row["method"], str(row["n_seeds"])] + [_format_value(row[f"{k}_mean"], row[f"{k}_ci95"], d)
+                                                    for k, _, d in columns] for _, row in summary.iterrows()]
+    return _markdown_table(["Method", "seeds"] + [h for _, h, _ in columns], rows)
+
+
 def _paired_table(paired: pd.DataFrame, scene: str, reference: str) -> str | None:
     part = paired[(paired["scene"] == scene) & (paired["reference"] == reference)] if len(paired) else paired
     if part.empty:
@@ -466,6 +507,17 @@ def summary_markdown(name: str, sweep: dict[str, Any], summary: pd.DataFrame, pe
                   "iterations): observable recall and PSNR at the fewest views any run of the scene took and at the "
                   "budget (a run that stopped early keeps its last value), and the area under recall against views "
                   "over the budget, divided by it (1.0: full recall from the first view).", ""] + equal_parts
+    ceiling_parts = []
+    for scene in scenes:
+        scene_rows = summary[summary["scene"] == scene] if len(summary) else summary
+        table = _ceiling_table(scene_rows)
+        if table:
+            ceiling_parts += [f"### {scene}", "", table, ""]
+    if ceiling_parts:
+        lines += ["## Against the oracle ceiling", "",
+                  "The ceiling is what an exhaustive capture with the same sensor and map settings reaches on the same "
+                  "layout (24 views at every metre of the reachable floor, `scanfleet.evaluation.oracle`); each value "
+                  "is a method's over the ceiling of its seed's layout, then averaged.", ""] + ceiling_parts
     paired_parts = []
     for scene in scenes:
         for reference in REFERENCE_METHODS:
@@ -505,6 +557,7 @@ def write_bench_report(out_dir: str | Path, name: str, runs: list, outcomes: dic
     bench_dir.mkdir(parents=True, exist_ok=True)
     per_run, curves = collect_runs(out_dir, runs, results_dir)
     equal_views = add_equal_view_columns(per_run, curves)
+    add_ceiling_columns(per_run, runs)
     summary = aggregate(per_run)
     paired = paired_differences(per_run)
     atomic_write_bytes(bench_dir / "runs.csv", per_run.to_csv(index=False, na_rep="n/a").encode())

@@ -250,7 +250,7 @@ class BenchRunsFailed(ScanfleetError):
 def bench_flow(scenes: list[str], variants: list[str], seeds: list[int], preset: str = "smoke", out_dir: str = "runs",
                dask_address: str | None = None, n_workers: int = 2, overrides: dict | None = None,
                scene_overrides: dict | None = None, name: str | None = None, rerun_complete: bool = False,
-               results_dir: str | None = None) -> dict:
+               results_dir: str | None = None, oracle: bool = False) -> dict:
     """Run a sweep on Dask (cells kept in results_dir and runs already complete are skipped, unfinished ones
     resumed; each finished run's cell kept as it finishes), then write tables and plots."""
     started = _dt.datetime.now(_dt.timezone.utc)
@@ -293,6 +293,11 @@ def bench_flow(scenes: list[str], variants: list[str], seeds: list[int], preset:
                     write_cell(results_dir, run, read_run_row(out, run, curve), curve)
                 log.info("bench %s: run %s %s in %.0f s (%d stages computed, %d reused)", name, run.run_id,
                          outcome["action"], outcome["wall_s"], outcome["stages_recomputed"], outcome["stages_cached"])
+    if oracle:  # each layout's exhaustive capture, stored beside its observable ground truth (computed once)
+        from scanfleet.evaluation.oracle import oracle_ceiling
+
+        for run in {(r.scene, r.seed): r for r in runs}.values():
+            oracle_ceiling(run.scene, config_from_dict(run.config), Path(out) / "oracle", progress=False)
     sweep = {"name": name, "scenes": list(scenes), "variants": [_canonical_variant(v) for v in variants],
              "seeds": [int(s) for s in seeds], "preset": preset, "overrides": dict(overrides or {}),
              "scene_overrides": dict(scene_overrides or {}), "dask_address": dask_address,
@@ -308,9 +313,10 @@ def bench_flow(scenes: list[str], variants: list[str], seeds: list[int], preset:
 def run_bench(preset: str = "smoke", out_dir: str | Path = "runs", dask_address: str | None = None,
               n_workers: int | None = None, scenes: list[str] | None = None, variants: list[str] | None = None,
               seeds: list[int] | None = None, overrides: dict[str, Any] | None = None, name: str | None = None,
-              rerun_complete: bool = False, results_dir: str | Path | None = None) -> dict:
+              rerun_complete: bool = False, results_dir: str | Path | None = None, oracle: bool = False) -> dict:
     """Run a bench preset (BENCH_PRESETS), optionally narrowed or changed; the report dict of `bench_flow`.
-    results_dir: keep each finished run's results cell there and skip the cells already there."""
+    results_dir: keep each finished run's results cell there and skip the cells already there. oracle: also run
+    (once per layout, then stored) each layout's exhaustive capture, so the tables show the ceiling."""
     if preset not in BENCH_PRESETS:
         raise ConfigError(f"unknown bench preset {preset!r}; choose one of {', '.join(BENCH_PRESETS)}")
     spec = BENCH_PRESETS[preset]
@@ -321,4 +327,4 @@ def run_bench(preset: str = "smoke", out_dir: str | Path = "runs", dask_address:
     sweep_runs(chosen_scenes, chosen_variants, chosen_seeds, spec.preset, merged, spec.scene_overrides)  # fail fast
     return bench_flow(chosen_scenes, chosen_variants, chosen_seeds, spec.preset, str(out_dir), dask_address,
                       n_workers or spec.n_workers, merged, spec.scene_overrides, name or preset, rerun_complete,
-                      str(results_dir) if results_dir else None)
+                      str(results_dir) if results_dir else None, oracle)

@@ -1,0 +1,102 @@
+"""Oracle ceiling per scene: the metrics an exhaustive capture reaches with the same sensor and map settings.
+
+The exhaustive capture stands at stations on the reachable floor (as the observable ground truth's, one per
+`ORACLE_STATION_SPACING` square) and looks around: `ORACLE_YAWS` yaws x three pitches (the robot's lowest,
+middle and highest), noise as configured. It runs through the ordinary pipeline as a scripted trajectory of one
+robot (`capture.source='trajectory'`, the budget lifted to every pose), so its TSDF, 3DGS and metrics are made
+exactly as a method's are. Its metrics are stored beside the observable ground truth (`oracle-<scene>-<key>.json`,
+keyed on the mesh and the sensor, robot, TSDF, 3DGS and metrics settings); the bench tables divide each method's
+recall and PSNR by them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from scanfleet.evaluation.observable import ObservableSettings, cache_dir, mesh_digest, reachable_stations
+
+log = logging.getLogger(__name__)
+
+ORACLE_YAWS = 8
+"""Yaws per station: 45 degrees apart, each seen twice by a 90 degree camera."""
+ORACLE_STATION_SPACING = 1.0
+"""Metres between the exhaustive capture's stations (24 views each): studio about 900 views, house about 4300."""
+CEILING_METRICS = ("recall_observable", "accuracy_observable_cm", "completion_observable_cm", "psnr_db",
+                   "psnr_observable_db", "views")
+SECTIONS = ("sensor", "robot", "tsdf", "occupancy", "gaussians", "prune", "metrics", "ingest")
+
+
+def oracle_viewpoints(scene, config) -> np.ndarray:
+    """(N, 5) x, y, z, yaw, pitch of the exhaustive capture (stations x yaws x pitches)."""
+    from dataclasses import replace
+
+    stations = reachable_stations(scene, replace(ObservableSettings.from_config(config),
+                                                 station_spacing=ORACLE_STATION_SPACING))
+    pitches = np.radians(np.unique([config.robot.pitch_min_deg, (config.robot.pitch_min_deg + config.robot.pitch_max_deg) / 2,
+                                    config.robot.pitch_max_deg]))
+    yaws = np.arange(ORACLE_YAWS) * 2 * np.pi / ORACLE_YAWS
+    rows = [(x, y, z, yaw, pitch) for x, y, z in stations for pitch in pitches for yaw in yaws]
+    return np.asarray(rows, dtype=float).reshape(-1, 5)
+
+
+def oracle_key(scene, config) -> str:
+    """Cache key of a scene's ceiling: the mesh and the settings that make the capture and its maps."""
+    settings = {name: json.loads(config.section_json(name)) for name in SECTIONS if hasattr(config, name)}
+    text = json.dumps({"mesh": mesh_digest(scene), "settings": settings, "yaws": ORACLE_YAWS,
+                       "spacing": ORACLE_STATION_SPACING, "version": 1},
+                      sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _ceiling_path(scene, config, folder: Path | None) -> Path:
+    name = "".join(c if c.isalnum() or c in "-_" else "_" for c in str(scene.name))[:40] or "scene"
+    return (folder or cache_dir()) / f"oracle-{name}-{oracle_key(scene, config)}.json"
+
+
+def stored_ceiling(scene, config, folder: Path | None = None) -> dict[str, float] | None:
+    """The scene's stored ceiling for these settings, or None when it was never computed."""
+    path = _ceiling_path(scene, config, folder)
+    return json.loads(path.read_text())["metrics"] if path.is_file() else None
+
+
+def oracle_ceiling(scene_name: str, config, out_dir: str | Path, folder: Path | None = None, progress: bool = True
+                   ) -> dict[str, float]:
+    """Run the exhaustive capture of a scene (or read its stored result) and return the ceiling metrics."""
+    from scanfleet.config import apply_overrides
+    from scanfleet.datasets.scenes import load_scene
+    from scanfleet.datasets.trajectory import Trajectory, write_trajectory
+    from scanfleet.geometry import viewpoint_to_pose
+    from scanfleet.pipeline import run_reconstruction
+    from scanfleet.store import atomic_write_json
+
+    scene = load_scene(scene_name, seed=config.seed)
+    stored = stored_ceiling(scene, config, folder)
+    if stored is not None:
+        return stored
+    views = oracle_viewpoints(scene, config)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / f"oracle-{scene.name}-{oracle_key(scene, config)}.parquet"
+    poses = np.stack([viewpoint_to_pose(*vp) for vp in views])
+    write_trajectory(path, Trajectory(np.zeros(len(views), int), poses, np.arange(len(views), dtype=np.int64) * 10**8))
+    run_config = apply_overrides(config, {"scene": scene_name, "robots": 1, "capture.source": "trajectory",
+                                          "capture.trajectory": str(path.resolve()), "capture.view_budget": len(views),
+                                          "capture.views_per_iteration": max(config.capture.views_per_iteration, 50)})
+    log.info("oracle ceiling of %s: %d views from %d stations", scene.name, len(views), len(views) // (3 * ORACLE_YAWS))
+    summary = run_reconstruction(run_config, out_dir, run_id=f"oracle-{scene.name}-{oracle_key(scene, config)}",
+                                 progress=progress)
+    metrics = {k: float(summary.metrics[k]) for k in CEILING_METRICS if k in summary.metrics}
+    atomic_write_json(_ceiling_path(scene, config, folder), {"scene": scene.name, "metrics": metrics,
+                                                             "run_id": summary.run_id, "views": len(views)})
+    return metrics
+
+
+def has_stored_ceilings(scene_name: str, folder: Path | None = None) -> bool:
+    """Whether any ceiling of a scene of that name is stored (a cheap check before loading the scene)."""
+    name = "".join(c if c.isalnum() or c in "-_" else "_" for c in str(scene_name))[:40] or "scene"
+    return any((folder or cache_dir()).glob(f"oracle-{name}-*.json"))
