@@ -388,6 +388,8 @@ def _equal_view_table(summary: pd.DataFrame, equal_views: int | None, budget: st
     columns = [("recall_observable_at_eq", f"Recall@{equal_views}", 3), ("psnr_db_at_eq", f"PSNR@{equal_views} (dB)", 2),
                ("recall_observable_at_budget", f"Recall@{budget}", 3), ("psnr_db_at_budget", f"PSNR@{budget} (dB)", 2),
                ("recall_observable_auc", "Recall AUC", 3)]
+    if str(equal_views) == str(budget):  # every run took the whole budget: one count to show
+        columns = [c for c in columns if not c[0].endswith("_at_budget")]
     columns = [c for c in columns if f"{c[0]}_mean" in summary]
     if not columns or summary.empty or equal_views is None:
         return None
