@@ -55,8 +55,12 @@ def first_difference(a: Path, b: Path) -> str | None:
                     return f"{iteration_dir.name}/{stage_dir.name}/{table.name} is missing from the second run"
                 x, y = pq.read_table(table), pq.read_table(other)
                 keep = [c for c in x.column_names if c not in TIMING_COLUMNS]
-                if x.column_names != y.column_names or not x.select(keep).equals(y.select(keep)):
-                    return f"{iteration_dir.name}/{stage_dir.name}/{table.name}"
+                if x.column_names != y.column_names or x.num_rows != y.num_rows:
+                    return f"{iteration_dir.name}/{stage_dir.name}/{table.name} (columns or row count)"
+                fx, fy = x.select(keep).to_pandas(), y.select(keep).to_pandas()
+                differ = [c for c in keep if not fx[c].equals(fy[c])]  # NaN-aware, exact
+                if differ:
+                    return f"{iteration_dir.name}/{stage_dir.name}/{table.name} (columns {', '.join(differ)})"
     return None
 
 

@@ -106,7 +106,7 @@ def test_scenes_export_writes_both_meshes(tmp_path):
 
 
 def test_quality_curve_from_stored_iterations_is_cached(smoke_run):
-    from scanfleet.evaluation.curves import CURVE_COLUMNS, quality_curve
+    from scanfleet.flows.curves import CURVE_COLUMNS, quality_curve
 
     _, summary = smoke_run
     curve = quality_curve(summary.run_dir.parent, summary.run_id, every_views=10)
@@ -120,7 +120,7 @@ def test_quality_curve_from_stored_iterations_is_cached(smoke_run):
 
 
 def test_curve_arithmetic():
-    from scanfleet.evaluation.curves import area_under_curve, curve_iterations, value_at_views
+    from scanfleet.flows.curves import area_under_curve, curve_iterations, value_at_views
 
     assert curve_iterations([8, 40, 40, 40], 50) == [2, 3] and curve_iterations([8, 40, 40, 40], 40) == [1, 2, 3] and curve_iterations([30, 30], 100) == [1]
     curve = {"views": [100, 200], "recall_observable": [0.5, 1.0]}
@@ -133,8 +133,8 @@ def test_curve_arithmetic():
 def test_oracle_ceiling_is_stored_and_divides_the_bench_values(tmp_path, monkeypatch):
     import pandas as pd
 
-    from scanfleet.evaluation import oracle
-    from scanfleet.evaluation.bench_report import add_ceiling_columns
+    from scanfleet.flows import oracle
+    from scanfleet.flows.bench_report import add_ceiling_columns
     from scanfleet.flows.bench import sweep_runs
 
     monkeypatch.setattr(oracle, "ORACLE_STATION_SPACING", 2.0)  # a handful of stations: a quick capture

@@ -10,7 +10,7 @@ With a results folder (`results_dir`; `scanfleet bench` keeps them in bench/resu
 summary row and quality curve are kept there as a small CSV per (scene, method, seed) cell, and a sweep skips
 the cells already there: commit them, and the sweep continues on any machine.
 
-After the runs, `<out>/bench_<name>/` gets (`scanfleet.evaluation.bench_report` writes it):
+After the runs, `<out>/bench_<name>/` gets (`scanfleet.flows.bench_report` writes it):
 
 - `runs.csv`: one row per run (metrics, per-iteration mean T_task/T_colla/T_sr, equal-view values, status);
 - `summary.csv`: per scene and method, mean, standard deviation and 95 % t-interval over seeds of every metric;
@@ -45,7 +45,7 @@ from prefect.cache_policies import NO_CACHE
 
 from scanfleet.config import build_config, config_from_dict
 from scanfleet.errors import ConfigError, ScanfleetError
-from scanfleet.evaluation.bench_report import (COMPARISON_KEYS, COMPARISON_METHODS, EXTRA_METRICS,  # noqa: F401
+from scanfleet.flows.bench_report import (COMPARISON_KEYS, COMPARISON_METHODS, EXTRA_METRICS,  # noqa: F401
                                                METRIC_COLUMNS, MetricColumn, aggregate, cell_path, curve_every_views,
                                                not_applicable_reason, paired_differences, read_cell, read_run_row,
                                                run_status, run_table, summary_markdown, t_interval, variant_description,
@@ -177,7 +177,7 @@ def run_sweep_entry(config: dict[str, Any], out_dir: str, run_id: str, rerun_com
     resume = status is not None and status != "complete"
     start = time.perf_counter()
     summary = run_reconstruction(config_from_dict(config), out_dir, run_id=run_id, resume=resume, progress=False)
-    from scanfleet.evaluation.bench_report import run_curve
+    from scanfleet.flows.bench_report import run_curve
 
     run_curve(out_dir, run_id, config["capture"]["view_budget"])  # on the worker: the report then only reads it
     return {**outcome, "action": "resumed" if resume else ("rerun" if status == "complete" else "fresh"),
@@ -287,14 +287,14 @@ def bench_flow(scenes: list[str], variants: list[str], seeds: list[int], preset:
                     continue
                 outcomes[run.run_id] = outcome
                 if results_dir:  # kept as it finishes: a sweep stopped later loses nothing done
-                    from scanfleet.evaluation.bench_report import run_curve
+                    from scanfleet.flows.bench_report import run_curve
 
                     curve = run_curve(out, run.run_id, run.config["capture"]["view_budget"])
                     write_cell(results_dir, run, read_run_row(out, run, curve), curve)
                 log.info("bench %s: run %s %s in %.0f s (%d stages computed, %d reused)", name, run.run_id,
                          outcome["action"], outcome["wall_s"], outcome["stages_recomputed"], outcome["stages_cached"])
     if oracle:  # each layout's exhaustive capture, stored beside its observable ground truth (computed once)
-        from scanfleet.evaluation.oracle import oracle_ceiling
+        from scanfleet.flows.oracle import oracle_ceiling
 
         for run in {(r.scene, r.seed): r for r in runs}.values():
             oracle_ceiling(run.scene, config_from_dict(run.config), Path(out) / "oracle", progress=False)

@@ -127,7 +127,7 @@ def write_cell(results_dir: str | Path, run, row: dict[str, Any], curve: pd.Data
 
 def run_curve(out_dir: str | Path, run_id: str, view_budget: int) -> pd.DataFrame | None:
     """A complete run's quality curve (computed once, then read from its final/quality_curve.parquet)."""
-    from scanfleet.evaluation.curves import quality_curve
+    from scanfleet.flows.curves import quality_curve
 
     try:
         return quality_curve(out_dir, run_id, every_views=curve_every_views(view_budget)).to_pandas()
@@ -139,7 +139,7 @@ def run_curve(out_dir: str | Path, run_id: str, view_budget: int) -> pd.DataFram
 def read_run_row(out_dir: str | Path, run, curve: pd.DataFrame | None = None) -> dict[str, Any]:
     """One run's row from its store: identity, config facts, status, final metrics, per-iteration mean planning
     times and, from its quality curve, the area under recall_observable against views (over its view budget)."""
-    from scanfleet.evaluation.curves import area_under_curve
+    from scanfleet.flows.curves import area_under_curve
     from scanfleet.inspect import Run
 
     config = run.config
@@ -196,7 +196,7 @@ def run_table(out_dir: str | Path, runs: list, results_dir: str | Path | None = 
 def add_equal_view_columns(per_run: pd.DataFrame, curves: dict[str, pd.DataFrame]) -> dict[str, int]:
     """Add `<metric>_at_eq` (CURVE_METRICS at the smallest final view count of any complete run of the scene) and
     `<metric>_at_budget` (at the scene's view budget) to per_run, in place; the equal view count per scene."""
-    from scanfleet.evaluation.curves import value_at_views
+    from scanfleet.flows.curves import value_at_views
 
     equal: dict[str, int] = {}
     if per_run.empty or "views" not in per_run:
@@ -221,10 +221,10 @@ def add_equal_view_columns(per_run: pd.DataFrame, curves: dict[str, pd.DataFrame
 
 def add_ceiling_columns(per_run: pd.DataFrame, runs: list) -> bool:
     """Add `recall_observable_of_ceiling` and `psnr_db_of_ceiling` (the run's value over its scene's stored oracle
-    ceiling, `scanfleet.evaluation.oracle`) and the ceilings themselves to per_run, in place; whether any was found."""
+    ceiling, `scanfleet.flows.oracle`) and the ceilings themselves to per_run, in place; whether any was found."""
     from scanfleet.config import config_from_dict
     from scanfleet.datasets.scenes import load_scene
-    from scanfleet.evaluation.oracle import has_stored_ceilings, stored_ceiling
+    from scanfleet.flows.oracle import has_stored_ceilings, stored_ceiling
 
     found = False
     by_id = {r.run_id: r for r in runs}
@@ -518,7 +518,7 @@ def summary_markdown(name: str, sweep: dict[str, Any], summary: pd.DataFrame, pe
     if ceiling_parts:
         lines += ["## Against the oracle ceiling", "",
                   "The ceiling is what an exhaustive capture with the same sensor and map settings reaches on the same "
-                  "layout (24 views at every metre of the reachable floor, `scanfleet.evaluation.oracle`); each value "
+                  "layout (24 views at every metre of the reachable floor, `scanfleet.flows.oracle`); each value "
                   "is a method's over the ceiling of its seed's layout, then averaged.", ""] + ceiling_parts
     paired_parts = []
     for scene in scenes:
@@ -669,7 +669,7 @@ def plot_quality_vs_views(path: Path, complete: pd.DataFrame, curves: dict[str, 
     seeds (a run that stopped keeps its last value) with the band of its 95 % t-interval."""
     import matplotlib.pyplot as plt
 
-    from scanfleet.evaluation.curves import value_at_views
+    from scanfleet.flows.curves import value_at_views
 
     scenes = list(dict.fromkeys(complete["scene"]))
     methods = list(dict.fromkeys(complete["method"]))
