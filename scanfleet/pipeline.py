@@ -23,6 +23,7 @@ import pyarrow as pa
 
 from scanfleet import __version__
 from scanfleet.config import RunConfig, config_from_dict
+from scanfleet.determinism import deterministic
 from scanfleet.errors import InputError, StoreError
 from scanfleet.frames import frames_to_table, table_to_frames
 from scanfleet.stages import ingest as ingest_module
@@ -299,6 +300,7 @@ def build_capture(config: RunConfig):
     return capture
 
 
+@deterministic  # one BLAS thread: results independent of the machine's core count (scanfleet.determinism)
 def run_reconstruction(config: RunConfig, out_dir: str | Path = "runs", run_id: str | None = None, resume: bool = False,
                        executor: Executor | None = None, progress: bool = True, capture=None, observer=None) -> RunSummary:
     """Run (or resume) a whole reconstruction: every iteration's stages, then the final mesh and metrics.

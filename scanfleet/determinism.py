@@ -1,0 +1,44 @@
+"""What keeps a run's results independent of the machine's threads and timing.
+
+Measured (bench/bench_determinism.py, smoke studio run, V6): two runs of the same config in fresh processes store
+identical outputs at every stage; with 2 BLAS threads instead of 1, the `segment` stage's features, objectness
+and top scores differed in their last bits (OpenBLAS splits a float64 matrix product differently across threads),
+which is enough to change a reconstruction task and, through the closed loop, every later view. So a run computes
+with one BLAS thread, whatever the machine (`single_blas_thread`); Open3D's parallel kernels (ray casting, TSDF
+integration, marching cubes after `canonical_mesh`) and torch (one intra-op thread, `gaussians.threads`) were
+found thread-count independent, and no decision reads a clock (the OR-tools time limit is 0 by default; a
+positive `paths.ortools_time_limit_s` makes tours depend on the machine's speed).
+
+What remains: different CPUs (AVX2 against AVX-512 kernels in OpenBLAS, oneDNN and Open3D) or library versions
+round differently, and the closed loop can amplify one rounding change into another trajectory; such a run is
+as different as another run of a nearby layout, so read machine-to-machine differences against the bench's
+intervals over seeds (README, Metrics).
+"""
+
+from __future__ import annotations
+
+import functools
+from contextlib import contextmanager
+from typing import Callable, Iterator, TypeVar
+
+F = TypeVar("F", bound=Callable)
+
+
+@contextmanager
+def single_blas_thread() -> Iterator[None]:
+    """Within the block, numpy/scipy BLAS and OpenMP pools use one thread (threadpoolctl), then the old limits return."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
+
+
+def deterministic(fn: F) -> F:
+    """Decorator: run fn under `single_blas_thread`."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with single_blas_thread():
+            return fn(*args, **kwargs)
+
+    return wrapper  # type: ignore[return-value]
