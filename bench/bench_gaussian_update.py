@@ -19,11 +19,11 @@ import time
 import numpy as np
 import torch
 
-from scanfleet.config import build_config
+from scanfleet.configure import build_config
 from scanfleet.datasets.scenes import load_scene
 from scanfleet.datasets.simulator import SimulatorSource, sweep_trajectory
 from scanfleet.datasets.trajectory import viewpoints_table
-from scanfleet.perception import held_out_truth, render_quality
+from scanfleet.run.perception import held_out_truth, render_quality
 from scanfleet.stages.gaussians import update_gaussians
 
 log = logging.getLogger("bench_gaussian_update")

@@ -11,7 +11,7 @@ view has seen them (the H_occ of the seen surfaces); their uncertainty U starts 
 is multiplied by 0.6 each time a view sees the point (its projected depth matches the rendered depth
 within 5 cm); each mesh instance is an instance with its category as label and objectness
 0.1 + 0.8 * (the seen share of its points), a completeness proxy, so partly seen objects fall in
-[C_min, C_max] = [0.2, 0.6]. Each iteration runs `plan_variant_iteration`: T_task = ESDF + frontiers +
+[C_min, C_max] = [0.2, 0.6]. Each iteration runs `scanfleet.run.planning.plan_iteration`: T_task = ESDF + frontiers +
 exploration viewpoints + reconstruction tasks, T_colla = reachability + modes + clustering, T_sr = one
 robot's ATSP tour and B-spline trajectory (`shared` is the grid graph built once for all robots).
 Targets on the project's 2-core machine: T_task + T_colla < 0.15 s and T_sr < 0.1 s per robot. Wall times
@@ -63,7 +63,7 @@ class FakePerception:
         """SurfaceInputs of the seen points: S (M, 3), U (M,), the instances table and point_instance (M,)."""
         import pyarrow as pa
 
-        from scanfleet.variants import SurfaceInputs
+        from scanfleet.run.planning import SurfaceInputs
 
         keep = self.seen
         ids = np.array(sorted(i for i in self.categories if np.any(self.point_instance == i)), np.int64)
@@ -79,22 +79,22 @@ class FakePerception:
 
 def run_loop(scene_name: str, n_robots: int, variant_name: str, width: int, height: int, budget: int, n_points: int) -> dict:
     """One closed loop of a variant; per-iteration timing rows and the run's totals."""
-    from scanfleet.config import EsdfConfig, OccupancyConfig, PlanningConfig, RobotConfig, SensorConfig
+    from scanfleet.config import OccupancyConfig, RunConfig, apply_overrides
     from scanfleet.datasets.renderer import Renderer
     from scanfleet.datasets.scenes import load_scene
     from scanfleet.frames import Frame
     from scanfleet.geometry import viewpoint_to_pose
+    from scanfleet.run.planning import plan_iteration
     from scanfleet.stages.occupancy import OccupancyGrid, update_occupancy
     from scanfleet.stages.robots import FleetState, validate_start_poses
-    from scanfleet.variants import get_variant, plan_variant_iteration
+    from scanfleet.variants import variant_overrides
 
-    variant = get_variant(variant_name)
+    config = apply_overrides(RunConfig(), {**variant_overrides(variant_name), "sensor.width": width, "sensor.height": height})
     scene = load_scene(scene_name)
     renderer = Renderer(scene)
-    sensor = SensorConfig(width=width, height=height)
+    sensor = config.sensor
     intr = sensor.intrinsics()
-    robot = RobotConfig()
-    planning = PlanningConfig(esdf=EsdfConfig(floor_z=scene.floor_z))
+    robot = config.robot
     grid = OccupancyGrid.for_bounds(scene.bounds[0], scene.bounds[1], OccupancyConfig())
     starts = np.array([[x, y, scene.floor_z + robot.camera_height, yaw, 0.0] for x, y, yaw in scene.start_poses(n_robots)])
     validate_start_poses(starts, scene.bounds[0], scene.bounds[1], robot, floor_z=scene.floor_z)
@@ -122,8 +122,7 @@ def run_loop(scene_name: str, n_robots: int, variant_name: str, width: int, heig
     while n_views < budget:
         surface = perception.inputs()
         w0, c0 = time.perf_counter(), time.process_time()
-        out = plan_variant_iteration(variant, grid, state, fleet.viewpoints, planning, robot, sensor,
-                                     surface=surface, start_time_s=fleet.time_s)
+        out = plan_iteration(config, grid, state, fleet.viewpoints, scene.floor_z, surface=surface, start_time_s=fleet.time_s)
         wall += time.perf_counter() - w0
         cpu += time.process_time() - c0
         state = out.frontier_state

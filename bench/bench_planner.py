@@ -25,25 +25,24 @@ log = logging.getLogger("bench_planner")
 
 
 def run_loop(scene_name: str, n_robots: int, width: int, height: int, budget: int, use_pitch: bool) -> dict:
-    from dataclasses import replace
-
-    from scanfleet.config import OccupancyConfig, RobotConfig, SensorConfig
+    from scanfleet.config import OccupancyConfig, RunConfig, apply_overrides
     from scanfleet.datasets.renderer import Renderer
     from scanfleet.datasets.scenes import load_scene
     from scanfleet.frames import Frame
     from scanfleet.geometry import viewpoint_to_pose
+    from scanfleet.run.planning import plan_iteration
     from scanfleet.stages.occupancy import OccupancyGrid, update_occupancy
-    from scanfleet.stages.paths import plan_iteration
-    from scanfleet.config import EsdfConfig, PlanningConfig
     from scanfleet.stages.robots import FleetState, validate_start_poses
+    from scanfleet.variants import variant_overrides
 
     scene = load_scene(scene_name)
     renderer = Renderer(scene)
-    sensor = SensorConfig(width=width, height=height)
+    # the exploration baseline: V1 (pitch 0) or V2 (pitch per task)
+    config = apply_overrides(RunConfig(), {**variant_overrides("V2" if use_pitch else "V1"), "sensor.width": width,
+                                           "sensor.height": height})
+    sensor = config.sensor
     intr = sensor.intrinsics()
-    robot = RobotConfig()
-    planning = PlanningConfig(esdf=EsdfConfig(floor_z=scene.floor_z))
-    planning = replace(planning, tasks=replace(planning.tasks, use_pitch=use_pitch))
+    robot = config.robot
     grid = OccupancyGrid.for_bounds(scene.bounds[0], scene.bounds[1], OccupancyConfig())
     starts = np.array([[x, y, scene.floor_z + robot.camera_height, yaw, 0.0] for x, y, yaw in scene.start_poses(n_robots)])
     validate_start_poses(starts, scene.bounds[0], scene.bounds[1], robot, floor_z=scene.floor_z)
@@ -73,7 +72,7 @@ def run_loop(scene_name: str, n_robots: int, width: int, height: int, budget: in
     state = None
     t_loop = time.perf_counter()
     while n_views < budget:
-        out = plan_iteration(grid, state, fleet.viewpoints, planning, robot, sensor, fleet.time_s)
+        out = plan_iteration(config, grid, state, fleet.viewpoints, scene.floor_z, start_time_s=fleet.time_s)
         state = out.frontier_state
         tm = out.timings
         rows.append((tm["T_task"], tm["T_colla"], float(np.sum(tm["T_sr"])), float(np.max(tm["T_sr"])),

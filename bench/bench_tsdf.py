@@ -14,7 +14,8 @@ import numpy as np
 import open3d as o3d
 import open3d.core as o3c
 
-from scanfleet.config import OccupancyConfig, TsdfConfig, build_config
+from scanfleet.config import OccupancyConfig, TsdfConfig
+from scanfleet.configure import build_config
 from scanfleet.datasets.scenes import load_scene
 from scanfleet.datasets.simulator import SimulatorSource, sweep_trajectory
 from scanfleet.datasets.trajectory import viewpoints_table

@@ -42,7 +42,8 @@ ViewerSaveOpt = typer.Option(None, "--viewer-save", help="write the viewer's rec
 
 def build_run_config(scene, robots, preset, seed, set_, config_file, trajectory=None, variant=None):
     """The effective run config from the shared CLI options."""
-    from scanfleet.config import build_config, parse_set_options
+    from scanfleet.config import parse_set_options
+    from scanfleet.configure import build_config
 
     overrides = {} if variant is None else {"variant": variant}
     if scene is not None:
@@ -97,7 +98,7 @@ def run(scene: Optional[str] = SceneOpt, robots: Optional[int] = RobotsOpt, pres
     """Run the reconstruction flow on a scene and print a summary."""
     _setup_logging(verbose)
     try:
-        from scanfleet.pipeline import resume_config
+        from scanfleet.run.pipeline import resume_config
 
         if resume:
             cfg = resume_config(out, resume)
@@ -157,7 +158,7 @@ def replay(paths: List[Path] = typer.Argument(..., help="ROS1 .bag files or ROS2
 
 def _run(cfg, out: Path, run_id: str | None, resume: bool, no_prefect: bool, viewer: str | None = None,
          viewer_save: Path | None = None) -> dict:
-    from scanfleet.pipeline import default_run_id, run_reconstruction
+    from scanfleet.run.pipeline import default_run_id, run_reconstruction
     from scanfleet.viewer import check_viewer, make_viewer
 
     viewer = viewer or ("rerun" if viewer_save else None)
@@ -201,7 +202,7 @@ def record(dest: Path = typer.Argument(..., help="bag to write: a .bag file (ROS
                 if ingested is not None:
                     frames += table_to_frames(ingested.table("frames"))
         else:
-            from scanfleet.pipeline import scripted_capture
+            from scanfleet.run.captures import scripted_capture
 
             capture = scripted_capture(build_run_config(scene, robots, preset, seed, set_, config))
             frames, index = [], 0
@@ -229,7 +230,7 @@ def rerun_command(run_id: str = typer.Argument(..., help="the parent run"),
     _setup_logging(False)
     try:
         from scanfleet.config import parse_set_options
-        from scanfleet.rerun import rerun
+        from scanfleet.run.rerun import rerun
 
         result = rerun(out, run_id, from_iter, stage, parse_set_options(set_ or []), new_id)
     except ScanfleetError as exc:

@@ -282,6 +282,9 @@ class EsdfConfig:
 class ExplorationTaskConfig:
     """Exploration tasks: one viewpoint per frontier cluster, the candidate that sees most of it."""
 
+    source: str = "frontiers"
+    """The exploration task generator: 'frontiers' (one viewpoint per frontier cluster, FUEL) or 'surface_elements'
+    (MS3DSR's viewpoints along the normals of surface-frontier elements, `scanfleet.stages.ms3dsr`)."""
     radii: tuple[float, ...] = (1.5, 2.0, 2.5)
     """Radii (m) of the circles of candidate viewpoints around a cluster's centre."""
     angle_step_deg: float = 15.0
@@ -300,6 +303,8 @@ class ExplorationTaskConfig:
     """Step of the occlusion ray cast, in cells."""
 
     def validate(self) -> None:
+        _require(self.source in ("frontiers", "surface_elements"),
+                 f"tasks.source must be 'frontiers' or 'surface_elements', not {self.source!r}")
         _require(len(self.radii) >= 1 and all(r > 0 for r in self.radii), "tasks.radii must be positive")
         _require(0 < self.angle_step_deg <= 180, "tasks.angle_step_deg must be in (0, 180]")
         _require(0 < self.pitch_step_deg <= 90, "tasks.pitch_step_deg must be in (0, 90]")
@@ -309,10 +314,18 @@ class ExplorationTaskConfig:
         _require(0.2 <= self.ray_step_cells <= 2.0, "tasks.ray_step_cells must be in [0.2, 2]")
 
 
+CLUSTER_METHODS = ("plain", "improved_kmeans", "acams", "ms3dsr")
+RECON_SOURCES = ("none", "surface", "semantic", "incompleteness")
+
+
 @dataclass(frozen=True)
 class ClusterConfig:
-    """Baseline multi-robot assignment: K-means on task positions, Hungarian matching to robots."""
+    """Multi-robot assignment: the method, and the baseline's K-means on task positions with Hungarian matching to robots."""
 
+    method: str = "improved_kmeans"
+    """'plain' (K-means + Hungarian, below), 'improved_kmeans' (the paper's, per mode; see the improved_kmeans section,
+    whose capacity_model 'dong' is Dong et al. 2019's), or a baseline's own assignment: 'acams' (modified MDMTSP by
+    iterative insertion) or 'ms3dsr' (TSP-greedy allocation)."""
     n_init: int = 4
     """K-means restarts (k-means++ seeding); the lowest inertia wins."""
     max_iter: int = 50
@@ -321,6 +334,7 @@ class ClusterConfig:
     """Seed of the k-means++ seeding (the result is deterministic for a seed)."""
 
     def validate(self) -> None:
+        _require(self.method in CLUSTER_METHODS, f"cluster.method must be one of {CLUSTER_METHODS}, not {self.method!r}")
         _require(self.n_init >= 1 and self.max_iter >= 1, "cluster.n_init and cluster.max_iter must be at least 1")
 
 
@@ -345,7 +359,8 @@ class PathConfig:
     view_at_tasks: bool = True
     """Also take a view exactly at each task reached (the step is cut short there)."""
     trajectory_backend: str = "polyline"
-    """How the executed path is timed and sampled: 'polyline' (smoothed grid path, rate-limited yaw/pitch); 'bspline' comes later."""
+    """How the executed path is timed and sampled: 'polyline' (smoothed grid path at v_max, rate-limited yaw/pitch) or
+    'bspline' (an optimised B-spline through the legs, see the bspline section; V6)."""
     snap_radius: float = 1.0
     """A robot or task off the traversable map is moved to the nearest traversable cell within this distance (m)."""
 
@@ -358,6 +373,8 @@ class PathConfig:
         _require(self.sample_dt > 0 and self.trajectory_dt > 0, "paths.sample_dt and paths.trajectory_dt must be positive")
         _require(self.max_views_per_robot >= 1, "paths.max_views_per_robot must be at least 1")
         _require(self.snap_radius >= 0, "paths.snap_radius must be non-negative")
+        _require(self.trajectory_backend in ("polyline", "bspline"),
+                 f"paths.trajectory_backend must be 'polyline' or 'bspline', not {self.trajectory_backend!r}")
 
 
 @dataclass(frozen=True)
@@ -682,8 +699,9 @@ class ReconTaskConfig:
     """Reconstruction tasks (Algorithm 1): POIs on uncertain surface points, one best viewpoint per POI."""
 
     source: str = "semantic"
-    """'semantic' (the paper: POIs per reconstruction instance O_rec) or 'surface' (variant V3, AIISRFE-like:
-    POIs over all surface points S and their uncertainty U_gs, no instances)."""
+    """The reconstruction task generator: 'semantic' (the paper: POIs per reconstruction instance O_rec), 'surface'
+    (variant V3, AIISRFE-like: POIs over all surface points S and their uncertainty U_gs, no instances),
+    'incompleteness' (ACAMS: incomplete objects, see the acams section) or 'none' (exploration tasks only)."""
     n_down: int = 5
     """N_down: every n_down-th point of an instance (in the order of S) is kept; 1 keeps all."""
     d_poi: float = 1.2
@@ -721,7 +739,7 @@ class ReconTaskConfig:
     """Reconstruction task ids are task_id_base + k (exploration task ids are frontier cluster ids, far below)."""
 
     def validate(self) -> None:
-        _require(self.source in ("semantic", "surface"), f"recon_tasks.source must be 'semantic' or 'surface', not {self.source!r}")
+        _require(self.source in RECON_SOURCES, f"recon_tasks.source must be one of {RECON_SOURCES}, not {self.source!r}")
         _require(self.n_down >= 1, "recon_tasks.n_down must be at least 1")
         _require(self.d_poi > 0, "recon_tasks.d_poi must be positive")
         _require(0.0 <= self.c_min <= self.c_max <= 1.0, "recon_tasks needs 0 <= c_min <= c_max <= 1")
@@ -743,6 +761,9 @@ class ReconTaskConfig:
 class ModeConfig:
     """Mode assignment: how many robots explore (global task shares), which ones (local task counts)."""
 
+    enabled: bool = True
+    """Split the robots into exploration and reconstruction modes and cluster each mode's tasks among its robots
+    (the paper, V5-V6); False puts all tasks and robots in one pool."""
     d_local: float = 6.0
     """d_local (m): a robot counts the exploration and reconstruction tasks within this xy distance."""
     min_robots_per_mode: int = 0
@@ -768,7 +789,7 @@ class ImprovedKMeansConfig:
     """w_B: weight of |D_r - D_mean|, the internal-distance balance (m)."""
     capacity_model: str = "improved"
     """'improved' (the paper: task-count and internal-distance balance) or 'dong' (Dong et al. 2019, variant V5:
-    task-count balance only, i.e. w_B = 0); `cluster_by_mode(method='dong')` sets 'dong' itself."""
+    task-count balance only, i.e. w_B = 0)."""
     n_init: int = 3
     """Starting clusterings: the plain K-means of `scanfleet.stages.cluster` (same seed), robot-seeded Lloyd, and
     n_init - 2 more k-means++ restarts; each is improved by local search and the lowest objective wins."""
@@ -930,22 +951,6 @@ class Ms3dsrConfig:
 
 
 @dataclass(frozen=True)
-class MethodConfig:
-    """The four method sections together."""
-
-    recon_tasks: ReconTaskConfig = field(default_factory=ReconTaskConfig)
-    modes: ModeConfig = field(default_factory=ModeConfig)
-    improved_kmeans: ImprovedKMeansConfig = field(default_factory=ImprovedKMeansConfig)
-    bspline: BsplineConfig = field(default_factory=BsplineConfig)
-
-    def validate(self) -> "MethodConfig":
-        """Check every section; raise ConfigError naming the problem. Returns self."""
-        for section in (self.recon_tasks, self.modes, self.improved_kmeans, self.bspline):
-            section.validate()
-        return self
-
-
-@dataclass(frozen=True)
 class LimitsConfig:
     """Resource caps: stop with a ResourceLimitError instead of being killed for memory (0 = no cap)."""
 
@@ -988,8 +993,8 @@ class RunConfig:
     preset: str = "default"
     """The preset these values started from: smoke, default or paper."""
     variant: str = "V6"
-    """The method variant (scanfleet.variants): V1 frontier swarm ... V6 the full method, or a re-implemented
-    baseline, ACAMS or MS3DSR."""
+    """The name of the variant whose values the config started from (scanfleet.variants: V1 frontier swarm ... V6 the
+    full method, or a re-implemented baseline, ACAMS or MS3DSR); a label for reports: the values are the fields."""
     sensor: SensorConfig = field(default_factory=SensorConfig)
     robot: RobotConfig = field(default_factory=RobotConfig)
     capture: CaptureConfig = field(default_factory=CaptureConfig)
@@ -1020,18 +1025,12 @@ class RunConfig:
         _require(bool(self.scene) or self.capture.source == "replay", "scene must be a scene name or a mesh path")
         _require(1 <= self.robots <= 64, f"robots must be between 1 and 64, not {self.robots}")
         _require(self.preset in PRESETS, f"preset must be one of {sorted(PRESETS)}, not {self.preset!r}")
-        from scanfleet.variants import VARIANTS
-
-        _require(self.variant in VARIANTS, f"variant must be one of {', '.join(VARIANTS)}, not {self.variant!r}")
+        _require(bool(str(self.variant).strip()), "variant must name the variant the config started from (V1-V6, ACAMS, MS3DSR)")
         for f in fields(self):
             value = getattr(self, f.name)
             if dataclasses.is_dataclass(value):
                 value.validate()
         return self
-
-    def method(self) -> MethodConfig:
-        """The full method's sections together."""
-        return MethodConfig(self.recon_tasks, self.modes, self.improved_kmeans, self.bspline)
 
     def planning(self, floor_z: float | None = None) -> PlanningConfig:
         """The planner's sections together (the ESDF's floor height set from the scene when given)."""
@@ -1138,11 +1137,6 @@ def _coerce(value: Any, target: Any, key: str) -> Any:
     raise ConfigError(f"{key}: unsupported field type {target}")
 
 
-def _suggest(word: str, options: list[str]) -> str:
-    close = difflib.get_close_matches(word, options, n=1, cutoff=0.5)
-    return f"; did you mean {close[0]!r}?" if close else f"; valid keys: {', '.join(sorted(options))}"
-
-
 def _set_path(obj: Any, parts: list[str], value: Any, key: str) -> Any:
     """A copy of the dataclass obj with the field at the dotted path parts set (coerced to its declared type)."""
     names = [f.name for f in fields(obj)]
@@ -1217,35 +1211,6 @@ def load_config_file(path: str | Path) -> dict[str, Any]:
         return _flatten(data)
     except RecursionError:
         raise ConfigError(f"config file {path} is nested too deeply; config keys are at most section.sub.key") from None
-
-
-def build_config(preset: str = "default", config_file: str | None = None, overrides: dict[str, Any] | None = None) -> RunConfig:
-    """Defaults, then the preset, then a config file, then explicit overrides; validated."""
-    if preset not in PRESETS:
-        raise ConfigError(f"unknown preset {preset!r}" + _suggest(preset, sorted(PRESETS)))
-    config = apply_overrides(RunConfig(preset=preset), PRESETS[preset])
-    file_overrides = {}
-    if config_file:
-        file_overrides = load_config_file(config_file)
-        file_overrides.pop("preset", None)
-    overrides = dict(overrides or {})
-    # the variant's own settings come first, so a file or --set can still change any of them
-    variant = overrides.get("variant", file_overrides.get("variant", config.variant))
-    config = apply_overrides(config, {**variant_overrides(str(variant)), "variant": variant})
-    if file_overrides:
-        config = apply_overrides(config, file_overrides)
-    if overrides:
-        config = apply_overrides(config, overrides)
-    return config
-
-
-def variant_overrides(name: str) -> dict[str, Any]:
-    """The dotted overrides that make a config the named variant (scanfleet.variants)."""
-    from scanfleet.variants import VARIANTS
-
-    if name not in VARIANTS:
-        raise ConfigError(f"unknown variant {name!r}" + _suggest(name, list(VARIANTS)))
-    return VARIANTS[name].overrides()
 
 
 def config_from_dict(data: dict[str, Any]) -> RunConfig:

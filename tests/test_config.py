@@ -2,7 +2,8 @@ import json
 
 import pytest
 
-from scanfleet.config import PRESETS, RunConfig, apply_overrides, build_config, config_from_dict, parse_set_options
+from scanfleet.config import PRESETS, RunConfig, apply_overrides, config_from_dict, parse_set_options
+from scanfleet.configure import build_config
 from scanfleet.errors import ConfigError
 
 

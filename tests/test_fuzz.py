@@ -50,7 +50,8 @@ from hypothesis.control import currently_in_test_context
 from hypothesis import strategies as st
 
 import scanfleet
-from scanfleet.config import PRESETS, RunConfig, apply_overrides, build_config, config_from_dict, parse_set_options
+from scanfleet.config import PRESETS, RunConfig, apply_overrides, config_from_dict, parse_set_options
+from scanfleet.configure import build_config
 from scanfleet.datasets.bag_writer import write_bag
 from scanfleet.datasets.bags import BagFrameSource
 from scanfleet.datasets.trajectory import POSE_COLUMNS, VIEWPOINT_COLUMNS, load_trajectory

@@ -6,10 +6,10 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from scanfleet.config import build_config
+from scanfleet.configure import build_config
 from scanfleet.errors import StoreError
 from scanfleet.inspect import Run, config_differences, list_runs, load_run, run_from_env
-from scanfleet.pipeline import run_reconstruction
+from scanfleet.run.pipeline import run_reconstruction
 from scanfleet.store import RunStore
 
 

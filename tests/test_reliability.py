@@ -14,9 +14,9 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
-from scanfleet.config import build_config
+from scanfleet.configure import build_config
 from scanfleet.errors import StoreError
-from scanfleet.pipeline import default_run_id, run_reconstruction
+from scanfleet.run.pipeline import default_run_id, run_reconstruction
 from scanfleet.store import RunStore
 
 SMOKE = {"capture.view_budget": 36}

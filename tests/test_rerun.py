@@ -4,10 +4,10 @@ import json
 
 import pytest
 
-from scanfleet.config import build_config
+from scanfleet.configure import build_config
 from scanfleet.errors import InputError, StoreError
-from scanfleet.pipeline import run_reconstruction
-from scanfleet.rerun import rerun
+from scanfleet.run.pipeline import run_reconstruction
+from scanfleet.run.rerun import rerun
 from scanfleet.store import RunStore
 
 

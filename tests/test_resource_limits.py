@@ -15,7 +15,8 @@ import pyarrow.parquet as pq
 import pytest
 
 import scanfleet.limits as limits
-from scanfleet.config import TsdfConfig, build_config
+from scanfleet.config import TsdfConfig
+from scanfleet.configure import build_config
 from scanfleet.errors import ResourceLimitError
 from scanfleet.frames import Frame
 from scanfleet.geometry import Intrinsics, viewpoint_to_pose
@@ -156,7 +157,8 @@ def test_restoring_snapshots_respects_the_cap():
 
 def test_pipeline_stops_at_the_cap_and_earlier_iterations_stay_readable(tmp_path, monkeypatch):
     """A smoke run whose map outgrows the cap in iteration 1: ResourceLimitError, iteration 0 intact, resume finishes."""
-    import scanfleet.pipeline as pipeline
+    import scanfleet.run.context as run_context
+    import scanfleet.run.pipeline as pipeline
     from scanfleet.store import RunStore
 
     # one start view per robot, so that iteration 0 stays under the cap and iteration 1 crosses it
@@ -167,7 +169,7 @@ def test_pipeline_stops_at_the_cap_and_earlier_iterations_stay_readable(tmp_path
         def __init__(self, tsdf_cfg, max_map_bytes=None):
             super().__init__(tsdf_cfg, max_map_bytes=cap if max_map_bytes is None else max_map_bytes)
 
-    monkeypatch.setattr(pipeline, "TsdfMap", CappedTsdfMap)
+    monkeypatch.setattr(run_context, "TsdfMap", CappedTsdfMap)
     with pytest.raises(ResourceLimitError, match="limits.max_map_mb"):
         pipeline.run_reconstruction(cfg, tmp_path, progress=False)
     store = RunStore(tmp_path, pipeline.default_run_id(cfg))
@@ -180,7 +182,7 @@ def test_pipeline_stops_at_the_cap_and_earlier_iterations_stay_readable(tmp_path
     for it in done:
         assert pq.read_table(store.stage_dir(it, "update_tsdf") / "tsdf_voxels.parquet").num_rows > 0
         assert store.outputs(it, "update_tsdf").table("tsdf_voxels").num_rows > 0
-    monkeypatch.setattr(pipeline, "TsdfMap", TsdfMap)  # a higher cap (here: none), then resume
+    monkeypatch.setattr(run_context, "TsdfMap", TsdfMap)  # a higher cap (here: none), then resume
     resumed = pipeline.run_reconstruction(cfg, tmp_path, run_id=store.run_id, resume=True, progress=False)
     assert resumed.stages_cached >= 2
     assert store.verify() == []

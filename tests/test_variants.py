@@ -1,65 +1,78 @@
-"""The ablation variants V1-V6: their compositions, config overrides, and one planning iteration of each."""
+"""The ablation variants V1-V6 and the baselines as data: their config values, and one planning iteration of each."""
+
+import ast
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pytest
 
-from scanfleet.config import EsdfConfig, OccupancyConfig, PlanningConfig, RobotConfig, RunConfig, SensorConfig
+from scanfleet.config import OccupancyConfig, RunConfig, apply_overrides
+from scanfleet.configure import build_config
 from scanfleet.errors import ConfigError
-from scanfleet.config import MethodConfig
+from scanfleet.run.planning import SurfaceInputs, plan_iteration
 from scanfleet.stages.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
-from scanfleet.stages.paths import TRAJECTORY_BACKENDS
-from scanfleet.variants import (
-    BASELINES, DEFAULT_VARIANT, VARIANTS, SurfaceInputs, apply_method_overrides, get_variant, plan_variant_iteration,
-)
+from scanfleet.variants import BASELINES, DEFAULT_VARIANT, VARIANTS, get_variant, variant_overrides
 
 RES = 0.1
-ROBOT = RobotConfig()
-SENSOR = SensorConfig()
 ABLATION = {n: v for n, v in VARIANTS.items() if n not in BASELINES}
+
+
+def column(key: str, names=ABLATION) -> list:
+    return [VARIANTS[n].values[key] for n in names]
 
 
 def test_the_six_variants_and_what_each_composes():
     assert list(ABLATION) == ["V1", "V2", "V3", "V4", "V5", "V6"] and DEFAULT_VARIANT == "V6"
-    assert [v.run_overrides["tasks.use_pitch"] for v in ABLATION.values()] == [False, True, True, True, True, True]
-    assert [v.recon_source for v in ABLATION.values()] == [None, None, "surface", "semantic", "semantic", "semantic"]
-    assert [v.mode_assignment for v in ABLATION.values()] == [False, False, False, False, True, True]
-    assert [v.clustering for v in ABLATION.values()] == ["plain", "plain", "plain", "plain", "dong", "improved"]
-    assert {v.task_source for v in ABLATION.values()} == {"frontiers"}
+    assert column("tasks.use_pitch") == [False, True, True, True, True, True]
+    assert column("recon_tasks.source") == ["none", "none", "surface", "semantic", "semantic", "semantic"]
+    assert column("modes.enabled") == [False, False, False, False, True, True]
+    assert column("cluster.method") == ["plain"] * 4 + ["improved_kmeans"] * 2
+    assert column("improved_kmeans.capacity_model") == ["improved"] * 4 + ["dong", "improved"]  # Dong's model, stated once
+    assert set(column("tasks.source")) == {"frontiers"}
     # the B-spline goes with the full method; V1-V5 keep the smoothed grid path (measured better on apartment)
-    assert {n: v.trajectory_backend for n, v in ABLATION.items()} == {**{f"V{i}": "polyline" for i in range(1, 6)}, "V6": "bspline"}
+    assert column("paths.trajectory_backend") == ["polyline"] * 5 + ["bspline"]
     assert all(v.description and v.name == k for k, v in VARIANTS.items())
 
 
 def test_the_two_baselines_are_variants_of_their_own():
     assert list(VARIANTS)[6:] == list(BASELINES) == ["ACAMS", "MS3DSR"]
-    acams, ms3dsr = VARIANTS["ACAMS"], VARIANTS["MS3DSR"]
-    assert (acams.task_source, acams.recon_source, acams.clustering) == ("frontiers", "incompleteness", "acams")
-    assert (ms3dsr.task_source, ms3dsr.recon_source, ms3dsr.clustering) == ("surface_elements", None, "ms3dsr")
-    assert not acams.mode_assignment and not ms3dsr.mode_assignment  # ACAMS switches modes inside its own solver
-    assert {acams.trajectory_backend, ms3dsr.trajectory_backend} == {"polyline"}
-    assert all("re-implementation" in v.description for v in (acams, ms3dsr))
-    assert get_variant("acams") is acams and RunConfig(variant="MS3DSR").validate().variant == "MS3DSR"
+    keys = ("tasks.source", "recon_tasks.source", "cluster.method", "modes.enabled", "paths.trajectory_backend")
+    assert [VARIANTS["ACAMS"].values[k] for k in keys] == ["frontiers", "incompleteness", "acams", False, "polyline"]
+    assert [VARIANTS["MS3DSR"].values[k] for k in keys] == ["surface_elements", "none", "ms3dsr", False, "polyline"]
+    assert all("re-implementation" in VARIANTS[n].description for n in BASELINES)
+    assert get_variant("acams") is VARIANTS["ACAMS"]
 
 
-def test_overrides_apply_to_the_run_config_and_the_method_sections():
-    for variant in VARIANTS.values():
-        config = variant.apply(RunConfig())
-        assert config.tasks.use_pitch == variant.run_overrides["tasks.use_pitch"]
-        assert config.paths.trajectory_backend == variant.trajectory_backend
-        method = variant.method_config()
-        if variant.recon_source in ("surface", "semantic"):
-            assert method.recon_tasks.source == variant.recon_source
-        if variant.clustering in ("dong", "improved"):
-            assert method.improved_kmeans.capacity_model == variant.clustering
-        assert set(variant.overrides()) >= set(variant.run_overrides)
+def test_every_variant_states_the_same_fields_and_they_are_config_fields():
+    keys = {frozenset(v.values) for v in VARIANTS.values()}
+    assert len(keys) == 1, "every variant states every field a variant sets, so none inherits another's by accident"
+    for name in VARIANTS:
+        config = build_config("smoke", overrides={"variant": name})
+        assert config.variant == name
+        for key, value in VARIANTS[name].values.items():
+            section, field = key.split(".")
+            assert getattr(getattr(config, section), field) == value
     assert get_variant("v3") is VARIANTS["V3"]
     with pytest.raises(ConfigError, match="V1"):
         get_variant("V7")
-    with pytest.raises(ConfigError, match="unknown method config key"):
-        apply_method_overrides(MethodConfig(), {"recon_tasks.n_downs": 3})
-    with pytest.raises(ConfigError):
-        apply_method_overrides(MethodConfig(), {"recon_tasks.n_down": 0})
+    with pytest.raises(ConfigError, match="unknown variant"):
+        build_config("smoke", overrides={"variant": "V7"})
+    # a file or --set still changes a variant's value
+    assert build_config("smoke", overrides={"variant": "V6", "modes.enabled": False}).modes.enabled is False
+
+
+def test_variants_are_data_and_config_does_not_import_them():
+    root = Path(__file__).resolve().parents[1] / "scanfleet"
+    imported = {node.module for node in ast.walk(ast.parse((root / "variants.py").read_text())) if isinstance(node, ast.ImportFrom)}
+    assert imported <= {"__future__", "dataclasses", "types", "typing", "scanfleet.errors"}
+    config_imports = {getattr(node, "module", None) or alias.name for node in ast.walk(ast.parse((root / "config.py").read_text()))
+                      if isinstance(node, (ast.Import, ast.ImportFrom)) for alias in node.names}
+    assert not any("variants" in str(name) for name in config_imports)
+
+
+def variant_config(name: str) -> RunConfig:
+    return apply_overrides(RunConfig(), variant_overrides(name))
 
 
 def small_world():
@@ -87,26 +100,25 @@ def small_world():
 
 @pytest.mark.parametrize("name", list(ABLATION))
 def test_one_planning_iteration_of_each_variant(name):
-    variant = VARIANTS[name]
+    config = variant_config(name)
     grid, surface, robots = small_world()
-    planning = PlanningConfig(esdf=EsdfConfig())
-    plan = plan_variant_iteration(variant, grid, None, robots, planning, ROBOT, SENSOR, surface=surface)
-    assert "bspline" not in TRAJECTORY_BACKENDS  # registered for the iteration only
+    plan = plan_iteration(config, grid, None, robots, surface=surface)
     t = plan.timings
     assert t["T_task"] > 0 and t["T_colla"] >= 0 and len(t["T_sr"]) == 2
     kinds = set(plan.tasks["kind"].to_pylist())
     assert "exploration" in kinds
-    if variant.recon_source is None:
+    source = config.recon_tasks.source
+    if source == "none":
         assert kinds == {"exploration"} and plan.pois.num_rows == 0
     else:
         assert "reconstruction" in kinds
-        expected = {-1} if variant.recon_source == "surface" else {4}
+        expected = {-1} if source == "surface" else {4}
         assert set(plan.pois["instance_id"].to_pylist()) == expected
     pitches = plan.tasks.filter(pa.compute.equal(plan.tasks["kind"], "exploration"))["pitch"].to_numpy()
     if name == "V1":
         assert np.all(pitches == 0)
-    assert sorted(plan.assignment["task_id"].to_pylist()) == sorted(plan.tasks["task_id"].to_pylist()) or variant.mode_assignment
-    if variant.mode_assignment:
+    assert sorted(plan.assignment["task_id"].to_pylist()) == sorted(plan.tasks["task_id"].to_pylist()) or config.modes.enabled
+    if config.modes.enabled:
         mode_of = dict(zip(plan.modes["robot"].to_pylist(), plan.modes["mode"].to_pylist()))
         kind_of = dict(zip(plan.tasks["task_id"].to_pylist(), plan.tasks["kind"].to_pylist()))
         for tid, r in zip(plan.assignment["task_id"].to_pylist(), plan.assignment["robot"].to_pylist()):
@@ -120,8 +132,7 @@ def test_one_planning_iteration_of_each_variant(name):
 def test_one_planning_iteration_of_each_baseline(name):
     grid, surface, robots = small_world()
     grid.observed[25:31, 22:27, 1:9] = False  # unknown space south of the box: the box is incomplete (ACAMS)
-    plan = plan_variant_iteration(VARIANTS[name], grid, None, robots, PlanningConfig(esdf=EsdfConfig()), ROBOT, SENSOR,
-                                  surface=surface)
+    plan = plan_iteration(variant_config(name), grid, None, robots, surface=surface)
     t = plan.timings
     assert t["T_task"] > 0 and t["T_colla"] > 0 and len(t["T_sr"]) == 2
     ids = set(plan.tasks["task_id"].to_pylist())

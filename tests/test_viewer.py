@@ -6,9 +6,9 @@ import pytest
 from typer.testing import CliRunner
 
 from scanfleet.cli import app
-from scanfleet.config import build_config
+from scanfleet.configure import build_config
 from scanfleet.errors import InputError
-from scanfleet.pipeline import run_reconstruction
+from scanfleet.run.pipeline import run_reconstruction
 from scanfleet.viewer import check_viewer
 
 SMOKE = ["--preset", "smoke", "--no-prefect", "--set", "capture.view_budget=12"]

@@ -43,9 +43,10 @@ import pandas as pd
 from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
 
-from scanfleet.config import build_config, config_from_dict
+from scanfleet.config import config_from_dict
+from scanfleet.configure import build_config
 from scanfleet.errors import ConfigError, ScanfleetError
-from scanfleet.pipeline import default_run_id, run_reconstruction
+from scanfleet.run.pipeline import default_run_id, run_reconstruction
 from scanfleet.store import RunStore, atomic_write_bytes, atomic_write_json
 
 log = logging.getLogger(__name__)
@@ -71,7 +72,7 @@ def _canonical_variant(name: str) -> str:
 def variant_overrides(name: str) -> dict[str, Any]:
     """The config overrides that make a run the named variant (the `variant` field, on which the loop dispatches,
     and the variant's own settings, `scanfleet.config.variant_overrides`); ConfigError naming the available ones."""
-    from scanfleet.config import variant_overrides as config_variant_overrides
+    from scanfleet.variants import variant_overrides as config_variant_overrides
 
     key = _canonical_variant(name)
     available = available_variants()

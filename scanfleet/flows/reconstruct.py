@@ -10,7 +10,7 @@ from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
 
 from scanfleet.config import config_from_dict
-from scanfleet.pipeline import RunSummary, run_reconstruction
+from scanfleet.run.pipeline import RunSummary, run_reconstruction
 
 
 class PrefectExecutor:

@@ -8,9 +8,10 @@ from pathlib import Path
 
 from prefect import flow
 
-from scanfleet.config import apply_overrides, build_config, config_from_dict
+from scanfleet.config import apply_overrides, config_from_dict
+from scanfleet.configure import build_config
 from scanfleet.flows.reconstruct import PrefectExecutor
-from scanfleet.pipeline import default_run_id, run_reconstruction
+from scanfleet.run.pipeline import default_run_id, run_reconstruction
 
 
 def replay_config(bags: list[str], config: dict | None = None, robots_from_namespaces: bool = False,

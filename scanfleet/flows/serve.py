@@ -79,7 +79,8 @@ def make_schedules(cron: str | Iterable[str] | None = None,
 
 def _config_dict(config: Any) -> dict[str, Any]:
     """A validated run config as a plain dict (from a RunConfig, a dict, or None for the default preset)."""
-    from scanfleet.config import build_config, config_from_dict
+    from scanfleet.config import config_from_dict
+    from scanfleet.configure import build_config
 
     if config is None:
         config = build_config("default")
@@ -314,7 +315,8 @@ def watch_bags(folder: str, out_dir: str = "runs", config: dict | None = None, r
 
 def main(argv: list[str] | None = None) -> None:
     """`python -m scanfleet.flows.serve`: build the run config from the usual options and serve."""
-    from scanfleet.config import build_config, parse_set_options
+    from scanfleet.config import parse_set_options
+    from scanfleet.configure import build_config
 
     parser = argparse.ArgumentParser(prog="python -m scanfleet.flows.serve", description=main.__doc__)
     parser.add_argument("--preset", default="default")

@@ -29,14 +29,13 @@ waits at the task), a view is taken every `sample_dt` s, at each task passed and
 executed length stops at `l_exec`, at most `max_views_per_robot` views.
 
 The backend's signature is that of `polyline_backend` (start, legs, model, cfg); the ESDF and the
-BsplineConfig come as keyword arguments or from `bspline_context(esdf, cfg)` (plan_paths does not pass
-them yet). Without an ESDF it falls back to the polyline backend with a warning.
+BsplineConfig come as keyword arguments (`scanfleet.stages.paths.trajectory_backend` binds them from
+the config plan_paths is given). Without an ESDF it falls back to the polyline backend with a warning.
 """
 
 from __future__ import annotations
 
 import contextlib
-import contextvars
 import logging
 import math
 from dataclasses import dataclass, field
@@ -44,43 +43,16 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import minimize
 
-from scanfleet.config import PathConfig
+from scanfleet.config import BsplineConfig, PathConfig
 from scanfleet.stages.esdf import Esdf
-from scanfleet.config import BsplineConfig
-from scanfleet.stages.paths import TRAJECTORY_BACKENDS, Leg, SampledTrajectory, polyline_backend, polyline_length
+from scanfleet.stages.trajectories import Leg, SampledTrajectory, polyline_backend, polyline_length
 from scanfleet.stages.robots import RobotModel
 
 log = logging.getLogger(__name__)
 
-_CONTEXT: contextvars.ContextVar[tuple[Esdf, BsplineConfig] | None] = contextvars.ContextVar("bspline_context", default=None)
-
 # p(u) = [1, u, u^2, u^3] @ _M @ [P_i, P_i+1, P_i+2, P_i+3] on knot interval i, u in [0, 1)
 _M = np.array([[1.0, 4.0, 1.0, 0.0], [-3.0, 0.0, 3.0, 0.0], [3.0, -6.0, 3.0, 0.0], [-1.0, 3.0, -3.0, 1.0]]) / 6.0
 _BIG_DISTANCE = 10.0  # stands in for an infinite ESDF distance (m)
-
-
-@contextlib.contextmanager
-def bspline_context(esdf: Esdf, cfg: BsplineConfig | None = None):
-    """Within the block, the 'bspline' backend reads this ESDF and config (plan_paths does not pass them)."""
-    token = _CONTEXT.set((esdf, cfg or BsplineConfig()))
-    try:
-        yield
-    finally:
-        _CONTEXT.reset(token)
-
-
-@contextlib.contextmanager
-def bspline_backend_registered(esdf: Esdf, cfg: BsplineConfig | None = None):
-    """Register the 'bspline' backend in TRAJECTORY_BACKENDS for the block (removed after unless it was there) with its ESDF."""
-    added = "bspline" not in TRAJECTORY_BACKENDS
-    if added:
-        TRAJECTORY_BACKENDS["bspline"] = bspline_backend
-    try:
-        with bspline_context(esdf, cfg):
-            yield
-    finally:
-        if added:
-            TRAJECTORY_BACKENDS.pop("bspline", None)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -559,13 +531,9 @@ def bspline_backend(start: np.ndarray, legs: list[Leg], model: RobotModel, cfg: 
                     bspline_cfg: BsplineConfig | None = None) -> SampledTrajectory:
     """The 'bspline' trajectory backend (signature of polyline_backend): optimised B-spline legs, sampled every sample_dt."""
     global _warned_no_esdf
-    context = _CONTEXT.get()
-    if esdf is None and context is not None:
-        esdf = context[0]
-        bspline_cfg = bspline_cfg or context[1]
     if esdf is None:
         if not _warned_no_esdf:
-            log.warning("bspline backend: no ESDF given (keyword esdf= or bspline_context); using the polyline backend")
+            log.warning("bspline backend: no ESDF given (keyword esdf=); using the polyline backend")
             _warned_no_esdf = True
         return polyline_backend(start, legs, model, cfg)
     trajectory, report = bspline_trajectory(start, legs, model, cfg, esdf, bspline_cfg)
@@ -573,5 +541,3 @@ def bspline_backend(start: np.ndarray, legs: list[Leg], model: RobotModel, cfg: 
         log.debug("bspline: %d of %d legs fell back to the polyline", report.fallbacks, len(legs))
     return trajectory
 
-
-bspline_backend.uses_esdf = True  # plan_paths may pass esdf= to backends that declare this

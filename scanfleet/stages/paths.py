@@ -15,20 +15,19 @@ traversable map (the inflated obstacle map), is timed by a trajectory backend. T
 backend moves at v_max along it while yaw and pitch turn toward the next task's at their rate
 limits (the robot waits at a task until both are reached), and takes a view every `sample_dt`
 seconds (and at each task reached), until the executed length reaches `l_exec` or the tour ends.
-A B-spline backend can register itself in TRAJECTORY_BACKENDS with the same signature.
+`paths.trajectory_backend` picks the backend: 'polyline' (`scanfleet.stages.trajectories`) or
+'bspline' (`scanfleet.stages.bspline`, which reads the ESDF and the `bspline` config section passed in).
 
-`plan_iteration` chains the stages of one iteration of the exploration baseline (ESDF, frontiers,
-tasks, assignment, paths) with the paper's timings T_task, T_colla and T_sr, and counts the visits
-of the tasks reached (`record_visits`) so that frontiers no view clears stop drawing robots.
+One planning iteration (ESDF, frontiers, tasks, modes, assignment, paths) is chained by
+`scanfleet.run.planning.plan_iteration`.
 """
 
 from __future__ import annotations
 
 import logging
-import math
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from typing import NamedTuple
 
 import numpy as np
@@ -37,13 +36,17 @@ from ortools.constraint_solver import pywrapcp, routing_enums_pb2  # imported he
 from scipy import sparse
 from scipy.sparse import csgraph
 
-from scanfleet.config import RobotConfig
+from scanfleet.config import BsplineConfig, PathConfig, RobotConfig
 from scanfleet.errors import ConfigError, InputError
 from scanfleet.geometry import wrap_angle
-from scanfleet.stages.esdf import Esdf, nearest_traversable, segments_on
-from scanfleet.config import PathConfig
 from scanfleet.schema import empty_table, make_table
+from scanfleet.stages.bspline import bspline_backend
+from scanfleet.stages.esdf import Esdf, nearest_traversable, segments_on
 from scanfleet.stages.robots import RobotModel
+from scanfleet.stages.trajectories import Leg, SampledTrajectory, TrajectoryBackend, polyline_backend, polyline_length
+
+TRAJECTORY_BACKENDS = ("polyline", "bspline")
+"""The values of paths.trajectory_backend."""
 
 log = logging.getLogger(__name__)
 
@@ -285,111 +288,6 @@ def shortcut_path(points: np.ndarray, esdf: Esdf) -> np.ndarray:
     return points[kept]
 
 
-def polyline_length(points: np.ndarray) -> float:
-    """Length (m) of a polyline (m, 2+)."""
-    points = np.asarray(points, float)
-    return float(np.linalg.norm(np.diff(points[:, :2], axis=0), axis=1).sum()) if len(points) > 1 else 0.0
-
-
-# ---------------------------------------------------------------------------------------------
-# Trajectory backends
-# ---------------------------------------------------------------------------------------------
-
-@dataclass
-class Leg:
-    """One leg of the executed path: polyline (m, 2) metres from the previous node to the task, and the task."""
-
-    points: np.ndarray
-    target: np.ndarray  # (5,) viewpoint of the task
-    task_id: int
-
-
-@dataclass
-class SampledTrajectory:
-    """Times t_s (T,) and viewpoints (T, 5) of the motion (row 0 = start, t = 0), which rows are views, length (m)."""
-
-    t_s: np.ndarray
-    states: np.ndarray
-    is_view: np.ndarray
-    length_m: float
-    tasks_reached: list[int]
-
-
-def _wrap(angle: float) -> float:
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
-
-
-def _toward(value: float, target: float, max_step: float) -> float:
-    delta = target - value
-    return target if abs(delta) <= max_step else value + math.copysign(max_step, delta)
-
-
-def polyline_backend(start: np.ndarray, legs: list[Leg], model: RobotModel, cfg: PathConfig) -> SampledTrajectory:
-    """Time the legs at v_max with rate-limited yaw/pitch toward each task; views every sample_dt, at tasks, and at the end.
-
-    The motion is integrated in steps of at most trajectory_dt (cut short at view times and at task
-    arrivals): the position advances up to v_max * h along the leg's polyline, yaw and pitch up to
-    their rate * h toward the task's; a task is reached when all three are. The executed length
-    never exceeds l_exec; at most max_views_per_robot views are taken.
-    """
-    x, y, z, yaw, pitch = (float(v) for v in start)
-    t = travelled = 0.0
-    rows = [(0.0, x, y, z, yaw, pitch, False)]
-    reached: list[int] = []
-    next_view = cfg.sample_dt
-    eps = 1e-9
-    n_views = 0
-    max_time = cfg.max_views_per_robot * cfg.sample_dt + 1.0
-    for leg in legs:
-        pts = [(float(px), float(py)) for px, py in (leg.points[:, :2] if len(leg.points) >= 2 else [(x, y), leg.target[:2]])]
-        seg = 1  # the vertex the robot is heading to
-        goal_yaw, goal_pitch = _wrap(float(leg.target[3])), float(leg.target[4])
-        arrived = False
-        while not arrived and travelled < cfg.l_exec - eps and t < max_time and n_views < cfg.max_views_per_robot:
-            h = min(cfg.trajectory_dt, next_view - t)
-            remaining = 0.0 if seg >= len(pts) else math.hypot(pts[seg][0] - x, pts[seg][1] - y) + sum(
-                math.hypot(pts[q + 1][0] - pts[q][0], pts[q + 1][1] - pts[q][1]) for q in range(seg, len(pts) - 1))
-            dyaw = _wrap(goal_yaw - yaw)
-            need = max(remaining / model.v_max, abs(dyaw) / model.yaw_rate, abs(goal_pitch - pitch) / model.pitch_rate)
-            budget = cfg.l_exec - travelled
-            if need <= h + eps and remaining <= budget + eps:
-                h, step = need, remaining
-                arrived = True
-            else:
-                step = min(model.v_max * h, remaining, budget)
-            travelled += step
-            while step > eps and seg < len(pts):  # walk `step` metres along the polyline
-                gap = math.hypot(pts[seg][0] - x, pts[seg][1] - y)
-                if gap <= step:
-                    x, y = pts[seg]
-                    step -= gap
-                    seg += 1
-                else:
-                    x += (pts[seg][0] - x) * step / gap
-                    y += (pts[seg][1] - y) * step / gap
-                    step = 0.0
-            if arrived:
-                x, y, yaw, pitch = float(leg.target[0]), float(leg.target[1]), goal_yaw, goal_pitch
-                reached.append(leg.task_id)
-            else:
-                yaw = _wrap(yaw + math.copysign(min(abs(dyaw), model.yaw_rate * h), dyaw))
-                pitch = _toward(pitch, goal_pitch, model.pitch_rate * h)
-            t += h
-            is_view = t >= next_view - eps or (arrived and cfg.view_at_tasks)
-            rows.append((t, x, y, z, yaw, pitch, is_view))
-            if is_view:
-                next_view = t + cfg.sample_dt
-                n_views += 1
-        if not arrived:
-            break
-    if not rows[-1][6] and len(rows) > 1 and n_views < cfg.max_views_per_robot:
-        rows[-1] = (*rows[-1][:6], True)  # the last pose of the iteration is always captured
-    data = np.array([r[:6] for r in rows], float)
-    return SampledTrajectory(data[:, 0], data[:, 1:], np.array([r[6] for r in rows]), travelled, reached)
-
-
-TrajectoryBackend = Callable[[np.ndarray, list[Leg], RobotModel, PathConfig], SampledTrajectory]
-TRAJECTORY_BACKENDS: dict[str, TrajectoryBackend] = {"polyline": polyline_backend}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -510,14 +408,23 @@ def plan_robot_tour(start: np.ndarray, task_ids: np.ndarray, targets: np.ndarray
     return RobotTour([int(task_ids[keep[o - 1]]) for o in order], costs, lengths, dropped, legs, solver)
 
 
+def trajectory_backend(cfg: PathConfig, esdf: Esdf, bspline: BsplineConfig | None = None) -> TrajectoryBackend:
+    """The backend `cfg.trajectory_backend` names, bound to what it reads (the B-spline: the ESDF and its config)."""
+    if cfg.trajectory_backend == "polyline":
+        return polyline_backend
+    if cfg.trajectory_backend == "bspline":
+        return partial(bspline_backend, esdf=esdf, bspline_cfg=bspline or BsplineConfig())
+    raise ConfigError(f"paths.trajectory_backend {cfg.trajectory_backend!r} is not available; choose one of {TRAJECTORY_BACKENDS}")
+
+
 def plan_paths(esdf: Esdf, robot_states: np.ndarray, tasks: pa.Table, assignment: pa.Table, cfg: PathConfig,
-               robot_cfg: RobotConfig, start_time_s=0.0) -> PathPlan:
-    """Tours, executed trajectories and next views of every robot (viewpoints (R, 5); clocks start_time_s, scalar or (R,))."""
+               robot_cfg: RobotConfig, start_time_s=0.0, bspline: BsplineConfig | None = None) -> PathPlan:
+    """Tours, executed trajectories and next views of every robot (viewpoints (R, 5); clocks start_time_s, scalar or (R,)).
+
+    The trajectory backend is `cfg.trajectory_backend`; `bspline` is its config when that is 'bspline' (defaults if None).
+    """
     t_start = time.perf_counter()
-    if cfg.trajectory_backend not in TRAJECTORY_BACKENDS:
-        raise ConfigError(f"paths.trajectory_backend {cfg.trajectory_backend!r} is not available; "
-                          f"choose one of {sorted(TRAJECTORY_BACKENDS)}")
-    backend = TRAJECTORY_BACKENDS[cfg.trajectory_backend]
+    backend = trajectory_backend(cfg, esdf, bspline)
     robot_states = np.asarray(robot_states, float)
     if robot_states.size == 0:
         raise InputError("plan_paths needs at least one robot; got zero robot states")
@@ -581,57 +488,3 @@ def plan_paths(esdf: Esdf, robot_states: np.ndarray, tasks: pa.Table, assignment
     next_views = make_table("viewpoints", view_cols) if view_cols["robot"] else empty_table("viewpoints")
     timings = {"T_sr": t_sr, "graph_s": graph_s, "solvers": solvers, "total_s": time.perf_counter() - t_start}
     return PathPlan(tours, trajectories, next_views, new_states, lengths, durations, timings, reached)
-
-
-# ---------------------------------------------------------------------------------------------
-# One planning iteration of the exploration baseline (no Prefect, no files)
-# ---------------------------------------------------------------------------------------------
-
-class IterationPlan(NamedTuple):
-    """Everything one planning iteration makes; timings holds T_task, T_colla (s) and T_sr (s per robot)."""
-
-    frontier_state: object  # FrontierState, updated in place
-    esdf: Esdf
-    tasks: pa.Table
-    frontiers: pa.Table
-    assignment: pa.Table
-    paths: PathPlan
-    timings: dict
-
-
-def plan_iteration(grid, frontier_state, robot_states: np.ndarray, planning, robot_cfg: RobotConfig, sensor,
-                   start_time_s=0.0) -> IterationPlan:
-    """ESDF, frontiers, exploration tasks, K-means assignment and paths for robots at (R, 5) on an OccupancyGrid.
-
-    `planning` is a PlanningConfig, `sensor` a SensorConfig. T_task covers the ESDF, the frontier
-    update and the viewpoints; T_colla the assignment; T_sr each robot's tour and path (the shared
-    grid graph build is `paths_shared_s`).
-    """
-    from scanfleet.stages.cluster import cluster_tasks
-    from scanfleet.stages.esdf import components_at, compute_esdf
-    from scanfleet.stages.frontiers import record_visits, update_frontiers
-    from scanfleet.stages.tasks import generate_tasks
-
-    robot_states = np.asarray(robot_states, float).reshape(-1, 5)
-    t0 = time.perf_counter()
-    esdf = compute_esdf(grid, planning.esdf, robot_cfg, robot_states[:, :2])
-    t1 = time.perf_counter()
-    frontier_state = update_frontiers(grid, frontier_state, planning.frontiers, floor_z=planning.esdf.floor_z)
-    t2 = time.perf_counter()
-    task_out = generate_tasks(grid, frontier_state, esdf, planning.tasks, robot_cfg, sensor)
-    t3 = time.perf_counter()
-    reachable = None
-    if task_out.tasks.num_rows:
-        task_xy = np.stack([task_out.tasks["x"].to_numpy(), task_out.tasks["y"].to_numpy()], axis=1)
-        task_comp = components_at(esdf, task_xy, planning.paths.snap_radius)
-        robot_comp = components_at(esdf, robot_states[:, :2], planning.paths.snap_radius)
-        reachable = (task_comp[:, None] == robot_comp[None, :]) & (task_comp[:, None] > 0)
-    cluster_out = cluster_tasks(task_out.tasks, robot_states, planning.cluster, reachable)
-    t4 = time.perf_counter()
-    plan = plan_paths(esdf, robot_states, task_out.tasks, cluster_out.assignment, planning.paths, robot_cfg, start_time_s)
-    record_visits(frontier_state, plan.tasks_reached)  # exploration task ids are cluster ids
-    timings = {"T_task": t3 - t0, "T_colla": t4 - t3, "T_sr": list(plan.timings["T_sr"]),
-               "paths_shared_s": plan.timings["graph_s"], "esdf_s": t1 - t0, "frontiers_s": t2 - t1,
-               "viewpoints_s": t3 - t2, "clusters_evaluated": task_out.timings["clusters_evaluated"],
-               "n_tasks": float(task_out.tasks.num_rows), "n_clusters": float(len(frontier_state.clusters))}
-    return IterationPlan(frontier_state, esdf, task_out.tasks, task_out.frontiers, cluster_out.assignment, plan, timings)

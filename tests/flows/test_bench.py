@@ -14,7 +14,7 @@ import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 
-from scanfleet.config import build_config
+from scanfleet.configure import build_config
 from scanfleet.errors import ConfigError
 from scanfleet.flows import bench
 from scanfleet.flows.bench import (BENCH_PRESETS, METRIC_COLUMNS, aggregate, bench_flow, run_bench, run_status, sweep_runs,

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pyarrow.parquet as pq
 
-from scanfleet.config import build_config
+from scanfleet.configure import build_config
 from scanfleet.datasets.scenes import load_scene
-from scanfleet.perception import gaussians_from_table, held_out_truth, render_quality
-from scanfleet.pipeline import run_reconstruction
+from scanfleet.run.perception import gaussians_from_table, held_out_truth, render_quality
+from scanfleet.run.pipeline import run_reconstruction
 
 
 def _map_after(run_dir, iteration: int):

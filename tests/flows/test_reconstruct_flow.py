@@ -5,10 +5,10 @@ import json
 import pyarrow.parquet as pq
 import pytest
 
-from scanfleet.config import build_config
+from scanfleet.configure import build_config
 from scanfleet.errors import ConfigError, InputError
 from scanfleet.metrics import metrics_dict
-from scanfleet.pipeline import run_reconstruction
+from scanfleet.run.pipeline import run_reconstruction
 
 
 def _timings(run_dir):

@@ -3,11 +3,12 @@
 import numpy as np
 import pytest
 
-from scanfleet.config import apply_overrides, build_config
+from scanfleet.config import apply_overrides
+from scanfleet.configure import build_config
 from scanfleet.datasets.bag_writer import write_bag
 from scanfleet.errors import InputError
 from scanfleet.frames import table_to_frames
-from scanfleet.pipeline import run_reconstruction
+from scanfleet.run.pipeline import run_reconstruction
 
 
 def _frames(summary, store_cls):

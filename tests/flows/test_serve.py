@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from scanfleet.config import build_config
+from scanfleet.configure import build_config
 from scanfleet.errors import ConfigError, ScanfleetError
 from scanfleet.flows.serve import (
     DEFAULT_REPLAY,

@@ -10,9 +10,9 @@ import pyarrow as pa
 import pytest
 from nbclient import NotebookClient
 
-from scanfleet.config import build_config
+from scanfleet.configure import build_config
 from scanfleet.inspect import Run
-from scanfleet.pipeline import run_reconstruction
+from scanfleet.run.pipeline import run_reconstruction
 from scanfleet.store import RunStore
 
 NOTEBOOKS = Path(__file__).resolve().parents[2] / "notebooks"

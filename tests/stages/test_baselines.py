@@ -8,8 +8,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from scanfleet.config import (AcamsConfig, EsdfConfig, FrontierConfig, Ms3dsrConfig, OccupancyConfig, PathConfig,
-                              ReconTaskConfig, RobotConfig, SensorConfig, build_config)
+from scanfleet.config import AcamsConfig, EsdfConfig, FrontierConfig, Ms3dsrConfig, OccupancyConfig, PathConfig, ReconTaskConfig, RobotConfig, SensorConfig
+from scanfleet.configure import build_config
 from scanfleet.stages.acams import (EXPLORATION, RECONSTRUCTION, incomplete_points, incompleteness_scores,
                                     incompleteness_tasks, insertion_assignment, solve_mdmtsp)
 from scanfleet.stages.baselines import baseline_assignment, travel_cost_matrix
@@ -271,7 +271,7 @@ def test_ms3dsr_allocation_on_a_grid_assigns_reachable_viewpoints_only():
 @pytest.mark.parametrize("name, gaussians", [("ACAMS", False), ("MS3DSR", True)])
 def test_each_baseline_runs_in_the_loop_on_the_tiny_scene(name, gaussians, tmp_path):
     """Neither baseline needs the 3DGS map: ACAMS runs without it (its objects' surface is then the TSDF's)."""
-    from scanfleet.pipeline import run_reconstruction
+    from scanfleet.run.pipeline import run_reconstruction
 
     cfg = build_config("smoke", overrides={"variant": name, "scene": "tiny", "capture.view_budget": 30,
                                            "gaussians.enabled": gaussians})

@@ -9,13 +9,12 @@ from scanfleet.config import EsdfConfig, OccupancyConfig, PathConfig, RobotConfi
 from scanfleet.errors import ConfigError
 from scanfleet.schema import make_table
 from scanfleet.stages.bspline import (
-    basis_matrix, bspline_backend, bspline_backend_registered, bspline_context, bspline_trajectory, esdf_distance,
-    optimise_leg,
+    basis_matrix, bspline_backend, bspline_trajectory, esdf_distance, optimise_leg,
 )
 from scanfleet.stages.esdf import compute_esdf
 from scanfleet.config import BsplineConfig
 from scanfleet.stages.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
-from scanfleet.stages.paths import TRAJECTORY_BACKENDS, Leg, SampledTrajectory, plan_paths, polyline_backend
+from scanfleet.stages.paths import Leg, SampledTrajectory, plan_paths, polyline_backend, trajectory_backend
 from scanfleet.stages.robots import RobotModel
 
 RES = 0.1
@@ -64,9 +63,7 @@ def test_bspline_stays_clear_by_the_footprint_and_within_the_speed_limit_round_a
     states, start, esdf = corridor_with_a_turn()
     tasks, assignment = one_task([5.0, 5.5, 1.0, 0.0, -0.2])
     cfg = PathConfig(trajectory_backend="bspline", l_exec=20.0, max_views_per_robot=100)
-    with bspline_backend_registered(esdf):
-        plan = plan_paths(esdf, start[None], tasks, assignment, cfg, ROBOT)
-    assert "bspline" not in TRAJECTORY_BACKENDS  # registered for the block only
+    plan = plan_paths(esdf, start[None], tasks, assignment, cfg, ROBOT)  # the backend is chosen by the config alone
     assert plan.tasks_reached == [7]
     tr = plan.trajectories
     t = tr["t_s"].to_numpy()
@@ -111,8 +108,7 @@ def test_executed_length_stops_at_l_exec():
     states, start, esdf = corridor_with_a_turn()
     tasks, assignment = one_task([5.0, 5.5, 1.0, 0.0, 0.0])
     cfg = PathConfig(trajectory_backend="bspline", l_exec=3.0)
-    with bspline_backend_registered(esdf):
-        plan = plan_paths(esdf, start[None], tasks, assignment, cfg, ROBOT)
+    plan = plan_paths(esdf, start[None], tasks, assignment, cfg, ROBOT, bspline=BsplineConfig())
     assert plan.path_length_m[0] == pytest.approx(3.0, abs=1e-6)
     assert plan.tasks_reached == []
     xy = np.stack([plan.trajectories["x"].to_numpy(), plan.trajectories["y"].to_numpy()], axis=1)
@@ -138,8 +134,7 @@ def test_backend_contract_and_missing_esdf():
     states, start, esdf = corridor_with_a_turn()
     leg = Leg(np.array([[1.0, 1.0], [1.0, 4.0]]), np.array([1.0, 4.0, 1.0, math.pi / 2, 0.0]), 5)
     cfg = PathConfig()
-    with bspline_context(esdf):
-        traj = bspline_backend(start, [leg], MODEL, cfg)
+    traj = trajectory_backend(PathConfig(trajectory_backend="bspline"), esdf)(start, [leg], MODEL, cfg)
     assert isinstance(traj, SampledTrajectory)
     assert traj.t_s[0] == 0.0 and traj.is_view[-1] and traj.tasks_reached == [5]
     assert traj.states.shape[1] == 5 and len(traj.t_s) == len(traj.states) == len(traj.is_view)
@@ -174,15 +169,15 @@ def test_spline_basis_and_esdf_interpolation():
     assert d[0] == pytest.approx(0.5, abs=0.05)  # mid-corridor: 0.5 m to the wall cell centres
 
 
-def test_config_validation_and_unregistered_backend():
+def test_config_validation_and_unknown_backend():
     BsplineConfig().validate()
     with pytest.raises(ConfigError):
         BsplineConfig(a_max=0).validate()
     states, start, esdf = corridor_with_a_turn()
     tasks, assignment = one_task([1.0, 3.0, 1.0, 0.0, 0.0])
-    if "bspline" not in TRAJECTORY_BACKENDS:
-        with pytest.raises(ConfigError, match="trajectory_backend"):
-            plan_paths(esdf, start[None], tasks, assignment, PathConfig(trajectory_backend="bspline"), ROBOT)
+    with pytest.raises(ConfigError, match="trajectory_backend"):
+        plan_paths(esdf, start[None], tasks, assignment, PathConfig(trajectory_backend="clothoid"), ROBOT)
+    assert trajectory_backend(PathConfig(), esdf) is polyline_backend
 
 
 def test_one_spline_passes_through_several_tasks_without_stopping():

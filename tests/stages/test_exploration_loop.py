@@ -17,8 +17,9 @@ from scanfleet.frames import Frame
 from scanfleet.metrics import FreeSpaceOracle, reachable_free_space
 from scanfleet.geometry import viewpoint_to_pose
 from scanfleet.stages.occupancy import OccupancyGrid, update_occupancy
-from scanfleet.stages.paths import plan_iteration
-from scanfleet.config import EsdfConfig, PlanningConfig
+from scanfleet.config import RunConfig, apply_overrides
+from scanfleet.run.planning import plan_iteration
+from scanfleet.variants import variant_overrides
 from scanfleet.stages.robots import (
     FleetState, footprint_probe_points, spin_viewpoints, start_viewpoints, validate_start_poses,
 )
@@ -38,7 +39,7 @@ def run_exploration(scene_name: str, n_robots: int, sensor: SensorConfig, budget
     renderer = renderer_module.Renderer(scene)
     intr = sensor.intrinsics()
     robot = RobotConfig()
-    planning = PlanningConfig(esdf=EsdfConfig(floor_z=scene.floor_z))
+    config = apply_overrides(RunConfig(sensor=sensor, robot=robot), variant_overrides("V1"))  # the exploration baseline
     grid = OccupancyGrid.for_bounds(scene.bounds[0], scene.bounds[1], OccupancyConfig())
     gt = FreeSpaceOracle(scene)
     starts = start_viewpoints(scene.start_poses(n_robots), robot, scene.floor_z)
@@ -63,7 +64,7 @@ def run_exploration(scene_name: str, n_robots: int, sensor: SensorConfig, budget
     timings = []
     frontier_state = None
     while n_views < budget:
-        out = plan_iteration(grid, frontier_state, fleet.viewpoints, planning, robot, sensor, fleet.time_s)
+        out = plan_iteration(config, grid, frontier_state, fleet.viewpoints, scene.floor_z, start_time_s=fleet.time_s)
         frontier_state = out.frontier_state
         timings.append(out.timings)
         nv = out.paths.next_views

@@ -198,7 +198,7 @@ def test_idle_robots_stay_and_bad_inputs_raise_clear_errors():
     with pytest.raises(InputError, match="robots"):
         plan_paths(esdf, starts, tasks, assignment_table([0], [5]), PathConfig(), ROBOT)
     with pytest.raises(ConfigError, match="trajectory_backend"):
-        plan_paths(esdf, starts, tasks, assignment_table([0], [0]), PathConfig(trajectory_backend="bspline"), ROBOT)
+        plan_paths(esdf, starts, tasks, assignment_table([0], [0]), PathConfig(trajectory_backend="clothoid"), ROBOT)
     empty = plan_paths(esdf, starts, tasks_table(np.zeros((0, 5))), assignment_table([], []), PathConfig(), ROBOT)
     assert empty.next_views.num_rows == 0 and empty.tours.num_rows == 0
 

@@ -4,8 +4,9 @@
   one batch per iteration.
 - `ReplayCapture`: frames recorded by real robots (ROS bags) or exported (COLMAP), grouped into
   iterations in time order; the views are the recorded camera poses.
-- The autonomous capture (the planner's next views rendered by the simulator) lives with the
-  planner stages in the pipeline.
+- `PlannerCapture`: the autonomous capture, the planner's next views rendered by the simulator.
+
+`build_capture` makes the capture a config describes.
 """
 
 from __future__ import annotations
@@ -18,10 +19,16 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from scanfleet.datasets.trajectory import viewpoints_table
+from scanfleet.config import RunConfig
+from scanfleet.datasets.bags import BagFrameSource, estimate_start_transforms, group_frames
+from scanfleet.datasets.scenes import load_scene
+from scanfleet.datasets.simulator import SimulatorSource, sweep_trajectory
+from scanfleet.datasets.trajectory import load_trajectory, viewpoints_table
 from scanfleet.errors import InputError
 from scanfleet.frames import Frame
-from scanfleet.geometry import backproject
+from scanfleet.geometry import backproject, viewpoints_to_poses
+from scanfleet.metrics import FreeSpaceOracle
+from scanfleet.stages.robots import spin_viewpoints, start_viewpoints, validate_start_poses
 
 log = logging.getLogger(__name__)
 
@@ -92,8 +99,6 @@ def recorded_bounds(frames: list[Frame], margin: float = 0.5, stride: int = 8) -
 def bag_replay_capture(paths: list[str], frames_per_iteration: int | None, iteration_seconds: float | None,
                        robots_from_namespaces: bool = False, scene=None, bag_config=None, estimate_starts: bool = False):
     """A ReplayCapture over ROS bags, with the read report (and ICP residuals when start poses are estimated)."""
-    from scanfleet.datasets.bags import BagFrameSource, estimate_start_transforms, group_frames
-
     source = BagFrameSource(paths if len(paths) > 1 else paths[0], bag_config, robots_from_namespaces=robots_from_namespaces)
     residuals = {}
     if estimate_starts:
@@ -118,16 +123,12 @@ class PlannerCapture:
     """Autonomous capture: the robots spin at their start poses, then take the views the planner plans."""
 
     def __init__(self, source, scene, start_viewpoints: np.ndarray, spin_views: int):
-        from scanfleet.stages.robots import spin_viewpoints
-
         self.source = source
         self.scene = scene
         self.bounds = np.asarray(scene.bounds, float)
         self.start_viewpoints = np.asarray(start_viewpoints, float)
         spins = spin_viewpoints(self.start_viewpoints, spin_views)  # (R, n, 5)
         robots = np.repeat(np.arange(len(spins), dtype=np.int32), spins.shape[1])
-        from scanfleet.geometry import viewpoints_to_poses
-
         poses = viewpoints_to_poses(spins.reshape(-1, 5))
         times = np.tile(np.arange(spins.shape[1], dtype=np.int64) * 400_000_000, len(spins))
         self._views: dict[int, pa.Table] = {0: viewpoints_table(robots, poses, times)}
@@ -144,3 +145,40 @@ class PlannerCapture:
 
     def frames(self, iteration: int, views: pa.Table, first_frame_index: int) -> list[Frame]:
         return self.source.capture(views, first_frame_index)
+
+
+def scripted_capture(config: RunConfig):
+    """The simulator capture of a run: a sweep of the scene's rooms or a trajectory file, batched per iteration."""
+    cap = config.capture
+    trajectory = load_trajectory(cap.trajectory, n_robots=config.robots) if cap.source == "trajectory" else None
+    scene = load_scene(config.scene, seed=config.seed)
+    if trajectory is None:
+        trajectory = sweep_trajectory(scene, config.robots, cap, config.robot)
+    if len(trajectory) == 0:
+        raise InputError("the capture has no views")
+    batches = trajectory.iteration_batches(cap.views_per_iteration, cap.view_budget)
+    return ScriptedCapture(SimulatorSource(scene, config.sensor, config.seed), batches, scene.bounds, scene)
+
+
+def planner_capture(config: RunConfig):
+    """The autonomous capture: robots start at the scene's start poses (validated) and follow the planner."""
+    scene = load_scene(config.scene, seed=config.seed)
+    starts = start_viewpoints(scene.start_poses(config.robots, config.robot.footprint_radius), config.robot, scene.floor_z)
+    lo, hi = scene.bounds
+    validate_start_poses(starts, lo, hi, config.robot, FreeSpaceOracle(scene).is_free, scene.floor_z)
+    return PlannerCapture(SimulatorSource(scene, config.sensor, config.seed), scene, starts, config.capture.initial_spin_views)
+
+
+def build_capture(config: RunConfig):
+    """The capture a config describes: the planner (autonomous), the simulator (sweep or trajectory) or a replay."""
+    if config.capture.source == "planner":
+        return planner_capture(config)
+    if config.capture.source != "replay":
+        return scripted_capture(config)
+    rp = config.replay
+    if not rp.paths:
+        raise InputError("capture.source='replay' needs replay.paths (scanfleet replay PATH ...)")
+    scene = load_scene(config.scene, seed=config.seed) if config.scene else None
+    capture, _, _ = bag_replay_capture(list(rp.paths), rp.frames_per_iteration or None, rp.iteration_seconds or None,
+                                       rp.robots_from_namespaces, scene, rp.bag_config(), rp.estimate_start_transforms)
+    return capture

@@ -7,6 +7,7 @@ config; the result is a new run whose manifest points to its parent, with a diff
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -18,11 +19,16 @@ import numpy as np
 
 from scanfleet.config import RunConfig, apply_overrides, config_from_dict
 from scanfleet.errors import InputError, StoreError
+from scanfleet.run.captures import build_capture
+from scanfleet.run.context import RunContext, new_maps
+from scanfleet.run.pipeline import initial_robots, open_run
+from scanfleet.run.planning import (PLANNER_STAGES, PlannerState, assign_modes_stage, cluster_stage, generate_tasks_stage,
+                                    plan_paths_stage)
 from scanfleet.store import DONE_MARKER, RunStore, atomic_write_json
 
 log = logging.getLogger(__name__)
 
-RERUNNABLE = ("generate_tasks", "cluster", "plan_paths")
+RERUNNABLE = PLANNER_STAGES
 
 
 def _link_stage(parent: RunStore, child: RunStore, iteration: int, stage: str) -> None:
@@ -41,9 +47,6 @@ def rerun(out_dir: str | Path, parent_id: str, iteration: int, stage: str, overr
           run_id: str | None = None) -> dict[str, Any]:
     """Re-run `stage` and the stages after it in `iteration` of run `parent_id` with config overrides; returns a summary
     with the new run id, which stages were recomputed or came from the cache, and the diff of their outputs."""
-    from scanfleet.pipeline import RunContext, _initial_robots, build_capture, new_maps, open_run
-    from scanfleet.planning import PlannerState, cluster_stage, generate_tasks_stage, plan_paths_stage
-
     if stage not in RERUNNABLE:
         raise InputError(f"--stage {stage!r} cannot be re-run alone; choose one of {', '.join(RERUNNABLE)}")
     parent = RunStore(out_dir, parent_id)
@@ -54,7 +57,7 @@ def rerun(out_dir: str | Path, parent_id: str, iteration: int, stage: str, overr
         raise StoreError(f"run {parent_id} has no completed {stage} in iteration {iteration}")
     config: RunConfig = apply_overrides(config_from_dict(manifest["config"]), overrides)
     tag = json.dumps(overrides, sort_keys=True, default=str)
-    run_id = run_id or f"{parent_id}-rerun-i{iteration}-{stage}-{__import__('hashlib').sha256(tag.encode()).hexdigest()[:6]}"
+    run_id = run_id or f"{parent_id}-rerun-i{iteration}-{stage}-{hashlib.sha256(tag.encode()).hexdigest()[:6]}"
     child = open_run(config, out_dir, run_id, resume=RunStore(out_dir, run_id).exists())
     child.update_manifest(parent={"run_id": parent_id, "iteration": iteration, "stage": stage, "overrides": overrides})
     order = RERUNNABLE.index(stage)
@@ -74,11 +77,13 @@ def rerun(out_dir: str | Path, parent_id: str, iteration: int, stage: str, overr
         previous_tours = child.outputs(iteration - 1, "plan_paths").table("tours")
         previous_gen_key = child.outputs(iteration - 1, "generate_tasks").key
     else:
-        robots, previous_tours, previous_gen_key = _initial_robots(ctx), None, ""
+        robots, previous_tours, previous_gen_key = initial_robots(ctx), None, ""
     generated = child.outputs(iteration, "generate_tasks") if order > 0 else generate_tasks_stage(
         ctx, iteration, fused, maps, planner, robots, previous_tours, previous_gen_key)
-    clustered = child.outputs(iteration, "cluster") if order > 1 else cluster_stage(
+    moded = child.outputs(iteration, "assign_modes") if order > 1 else assign_modes_stage(
         ctx, iteration, generated, fused, maps, planner, robots)
+    clustered = child.outputs(iteration, "cluster") if order > 2 else cluster_stage(
+        ctx, iteration, generated, moded, fused, maps, planner, robots)
     plan_paths_stage(ctx, iteration, generated, clustered, fused, maps, planner, robots)
     diff = diff_outputs(parent, child, iteration, RERUNNABLE[order:])
     summary = {"run_id": run_id, "run_dir": str(child.run_dir), "parent": parent_id, "iteration": iteration,

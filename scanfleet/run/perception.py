@@ -1,4 +1,4 @@
-"""Perception stages beyond the TSDF, wired to the store: open-vocabulary 3D segmentation.
+"""The perception stages of a run, wired to the store: ingest, update_tsdf, update_gaussians, prune, segment.
 
 Surface points S come from the TSDF (its marching-cubes vertices, as 0.05 m voxel centres) until
 the 3DGS map's occupied voxels H_occ take over; the segmentation keys its instances by voxel, so S
@@ -9,19 +9,61 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
 
-from scanfleet.schema import make_table
-from scanfleet.stages import proposals as proposals_module
-from scanfleet.stages import segment as segment_module
+from scanfleet.frames import table_to_frames
+from scanfleet.geometry import viewpoint_to_pose, world_to_camera
+from scanfleet.metrics import Metric
+from scanfleet.run.context import MapState, RunContext, ensure_maps, restore_maps, run_cached
+from scanfleet.schema import make_table, table_metadata
+from scanfleet.segment_metrics import gt_point_instances, instance_metrics, object_sizes
+from scanfleet.stages.ingest import ingest
+from scanfleet.stages.occupancy import update_occupancy
 from scanfleet.stages.proposals import categories_from_instances_table, make_proposer, propose_frames
-from scanfleet.stages.segment import SegmentState, segment
-from scanfleet.store import StageOutputs, code_version, run_stage
+from scanfleet.stages.segment import SegmentState, point_instance_array, save_instance_topdown, segment
+from scanfleet.stages.tsdf import update_tsdf
+from scanfleet.stages.vocabulary import load_vocabulary
+from scanfleet.store import StageOutputs, sha256_bytes, table_to_parquet_bytes
 
 log = logging.getLogger(__name__)
+
+# The 3DGS modules (scanfleet.stages.gaussians) are imported inside the functions that use them: they import
+# torch, which takes seconds, and a run without 3DGS (or a replay, the CLI's other commands) never needs it.
+
+
+def ingest_stage(ctx: RunContext, iteration: int, viewpoints: pa.Table, first_frame_index: int) -> StageOutputs:
+    """Render (or read) the requested views and store them as the frames table."""
+    inputs = {"viewpoints": sha256_bytes(table_to_parquet_bytes(viewpoints)), "source": ctx.capture.identity(),
+              "first_frame_index": str(first_frame_index)}
+
+    def compute():
+        table = ingest(ctx.capture.frames(iteration, viewpoints, first_frame_index), ctx.config.ingest)
+        # downstream stages read the stored (PNG, millimetre) frames, so a resumed run sees the same data
+        return {"viewpoints": viewpoints, "frames": table}, table_to_frames(table)
+
+    return run_cached(ctx, iteration, "ingest", inputs, compute)
+
+
+def update_tsdf_stage(ctx: RunContext, iteration: int, ingested: StageOutputs, maps: MapState, previous_key: str) -> StageOutputs:
+    """Fuse the iteration's frames into the TSDF (ASH) and the occupancy grid; store a TSDF delta and the grid."""
+    inputs = {"frames": ingested.hashes["frames"], "previous": previous_key}
+
+    def compute():
+        if maps.key != previous_key:
+            restore_maps(ctx, maps, iteration - 1)
+        frames = ingested.value if ingested.value is not None else table_to_frames(ingested.table("frames"))
+        update_tsdf(maps.tsdf, frames)
+        update_occupancy(maps.occupancy, frames)
+        return {"tsdf_voxels": maps.tsdf.to_table(only_touched=True), "occupancy_cells": maps.occupancy.to_table()}, None
+
+    out = run_cached(ctx, iteration, "update_tsdf", inputs, compute)
+    if not out.cache_hit:
+        maps.key = out.key
+    return out
 
 
 @dataclass
@@ -34,7 +76,7 @@ class SemanticState:
     proposer: Any = None
 
 
-def segmentation_available(ctx) -> bool:
+def segmentation_available(ctx: RunContext) -> bool:
     """The simulated detector needs the scene's instance ids; a real recording needs the clip backend's weights."""
     cfg = ctx.config.segment
     return cfg.proposer == "clip" or (ctx.scene is not None and ctx.config.capture.source != "replay")
@@ -48,29 +90,24 @@ def voxel_centres(points: np.ndarray, voxel: float) -> np.ndarray:
     return ((cells + 0.5) * voxel).astype(np.float32)
 
 
-def tsdf_surface_points(maps, voxel: float) -> np.ndarray:
+def tsdf_surface_points(maps: MapState, voxel: float) -> np.ndarray:
     """Surface points S from the TSDF: its zero-crossings as voxel centres."""
     return voxel_centres(maps.tsdf.surface_points(), voxel)
 
 
-def _ensure_semantics(ctx, sem: SemanticState) -> None:
+def _ensure_semantics(ctx: RunContext, sem: SemanticState) -> None:
     if sem.vocab is None:
-        from scanfleet.stages.vocabulary import load_vocabulary
-
         sem.vocab = load_vocabulary()
         category_of = categories_from_instances_table(ctx.scene.instances_table()) if ctx.scene is not None else None
         sem.proposer = make_proposer(ctx.config.segment, sem.vocab, category_of)
 
 
-def segment_stage(ctx, iteration: int, ingested: StageOutputs, fused: StageOutputs, maps, sem: SemanticState,
+def segment_stage(ctx: RunContext, iteration: int, ingested: StageOutputs, fused: StageOutputs, maps: MapState, sem: SemanticState,
                   previous_key: str, gaussians: StageOutputs | None = None) -> StageOutputs:
     """Project each frame's 2D proposals onto S, match or start 3D instances, fuse, merge; objectness and O_rec.
 
     S is the 3DGS map's occupied voxels H_occ when the Gaussian stages run (`gaussians`), else the TSDF surface.
     """
-    from scanfleet.frames import table_to_frames
-    from scanfleet.pipeline import _timed, ensure_maps
-
     cfg = ctx.config.segment
     inputs = {"frames": ingested.hashes["frames"], "previous": previous_key,
               "surface": gaussians.hashes["occupied_voxels"] if gaussians is not None else fused.key}
@@ -96,21 +133,15 @@ def segment_stage(ctx, iteration: int, ingested: StageOutputs, fused: StageOutpu
                                               {"source": source, "voxel_size": repr(cfg.voxel_size)})
         return tables, None
 
-    out = _timed(ctx, iteration, "segment", lambda: run_stage(
-        ctx.store, iteration, "segment", ctx.config.section_json("segment"),
-        code_version(segment_module, proposals_module, tsdf_surface_points), inputs, compute))
+    out = run_cached(ctx, iteration, "segment", inputs, compute)
     if not out.cache_hit:
         sem.key = out.key
     return out
 
 
-def segmentation_metrics(ctx, last_iteration: int) -> list:
+def segmentation_metrics(ctx: RunContext, last_iteration: int) -> list:
     """Instance recall/precision at IoU 0.5 (objects > 0.3 m) and label accuracy against the scene's ground truth;
     draws final/instances_topdown.png."""
-    from scanfleet.metrics import Metric
-    from scanfleet.segment_metrics import gt_point_instances, instance_metrics, object_sizes
-    from scanfleet.stages.segment import point_instance_array, save_instance_topdown
-
     out = ctx.store.outputs(last_iteration, "segment")
     if out is None:
         return []
@@ -170,7 +201,6 @@ def gaussians_table(gmap) -> pa.Table:
 
 def gaussians_from_table(table: pa.Table):
     """The `gaussians` table -> a GaussianMap."""
-    from scanfleet.schema import table_metadata
     from scanfleet.stages.gaussians import GaussianMap
 
     sh_degree = int(table_metadata(table).get("sh_degree", 0))
@@ -215,11 +245,9 @@ def _training_log_table(rows: list[dict]) -> pa.Table:
     return make_table("training_log", {c: [r[c] for r in rows] for c in LOG_COLUMNS})
 
 
-def _restore_gaussians(ctx, gs: GaussianState, iteration: int, key: str, include_last_prune: bool = True) -> None:
+def _restore_gaussians(ctx: RunContext, gs: GaussianState, iteration: int, key: str, include_last_prune: bool = True) -> None:
     """Make gs the state after the Gaussian stages of `iteration` (key), from the store (without that
     iteration's prune when include_last_prune is False: the prune stage itself restores this way)."""
-    from scanfleet.frames import table_to_frames
-
     gs.keyframes = []
     gs.frames_seen = 0
     gs.frames_at_last_prune = 0
@@ -239,7 +267,7 @@ def _restore_gaussians(ctx, gs: GaussianState, iteration: int, key: str, include
     gs.key = key
 
 
-def update_gaussians_stage(ctx, iteration: int, ingested: StageOutputs, gs: GaussianState, previous: StageOutputs | None,
+def update_gaussians_stage(ctx: RunContext, iteration: int, ingested: StageOutputs, gs: GaussianState, previous: StageOutputs | None,
                            previous_update: StageOutputs | None) -> StageOutputs:
     """Seed and optimise the global 3DGS map on the new frames (and older keyframes); cache the loss in H_occ.
 
@@ -249,21 +277,14 @@ def update_gaussians_stage(ctx, iteration: int, ingested: StageOutputs, gs: Gaus
     """
     import torch
 
-    from scanfleet.frames import table_to_frames
-    from scanfleet.pipeline import _timed
-    from scanfleet.stages.gaussians import update as update_module
-    from scanfleet.stages.gaussians import uncertainty as uncertainty_module
-    from scanfleet.stages.gaussians.update import update_gaussians
     from scanfleet.stages.gaussians.uncertainty import update_surface_uncertainty
-
-    import json
+    from scanfleet.stages.gaussians.update import update_gaussians
 
     cfg = ctx.config
     previous_key = previous.key if previous is not None else ""
     inputs = {"frames": ingested.hashes["frames"],
               "gaussians": previous.hashes["gaussians"] if previous is not None else "",
               "occupied_voxels": previous_update.hashes["occupied_voxels"] if previous_update is not None else ""}
-    config_json = json.dumps({"gaussians": cfg.section_json("gaussians"), "uncertainty": cfg.section_json("uncertainty")}, sort_keys=True)
 
     def compute():
         torch.set_num_threads(cfg.gaussians.threads)
@@ -277,9 +298,7 @@ def update_gaussians_stage(ctx, iteration: int, ingested: StageOutputs, gs: Gaus
         return {"gaussians": gaussians_table(gs.gmap), "occupied_voxels": occupied_voxels_table(gs.cache),
                 "training_log": _training_log_table(rows)}, None
 
-    out = _timed(ctx, iteration, "update_gaussians", lambda: run_stage(
-        ctx.store, iteration, "update_gaussians", config_json, code_version(update_module, uncertainty_module, gaussians_table),
-        inputs, compute))
+    out = run_cached(ctx, iteration, "update_gaussians", inputs, compute)
     if not out.cache_hit:
         gs.key = out.key
     return out
@@ -290,11 +309,9 @@ def prune_due(gs_frames_seen: int, frames_at_last_prune: int, every: int) -> boo
     return gs_frames_seen - frames_at_last_prune >= every
 
 
-def prune_stage(ctx, iteration: int, updated: StageOutputs, fused: StageOutputs, maps, gs: GaussianState,
+def prune_stage(ctx: RunContext, iteration: int, updated: StageOutputs, fused: StageOutputs, maps: MapState, gs: GaussianState,
                 frames_seen: int) -> StageOutputs:
     """ASH-guided pruning: TSDF surface points into a KD-tree, Gaussians farther than 0.05 m from it removed."""
-    from scanfleet.pipeline import _timed, ensure_maps
-    from scanfleet.stages.gaussians import prune as prune_module
     from scanfleet.stages.gaussians.prune import prune_far_from_surface
 
     cfg = ctx.config
@@ -311,8 +328,7 @@ def prune_stage(ctx, iteration: int, updated: StageOutputs, fused: StageOutputs,
                                          "n_pruned": [n_pruned], "n_after": [len(gs.gmap)]})
         return {"gaussians": gaussians_table(gs.gmap), "prune_log": table}, None
 
-    out = _timed(ctx, iteration, "prune", lambda: run_stage(
-        ctx.store, iteration, "prune", cfg.section_json("prune"), code_version(prune_module, gaussians_table), inputs, compute))
+    out = run_cached(ctx, iteration, "prune", inputs, compute)
     if not out.cache_hit:
         gs.key = out.key
     gs.frames_at_last_prune = frames_seen
@@ -335,7 +351,6 @@ def test_viewpoints(scene, n_views: int, seed: int, camera_height: float, footpr
 def held_out_truth(scene, config, renderer=None) -> tuple[np.ndarray, list[np.ndarray]]:
     """The run's held-out test views (n, 5) and the simulator's RGB images of them ((H, W, 3) float in [0, 1])."""
     from scanfleet.datasets.renderer import Renderer
-    from scanfleet.geometry import viewpoint_to_pose
 
     views = test_viewpoints(scene, config.metrics.n_test_views, config.seed, config.robot.camera_height,
                             config.robot.footprint_radius)
@@ -350,7 +365,6 @@ def render_quality(gmap, views: np.ndarray, truths: list[np.ndarray], config) ->
     """PSNR (dB) and SSIM of the map rendered at each view (n, 5) against its truth image; also the (rendered, truth) pairs."""
     import torch
 
-    from scanfleet.geometry import viewpoint_to_pose, world_to_camera
     from scanfleet.stages.gaussians.quality import psnr, ssim
 
     intr = config.sensor.intrinsics()
@@ -368,10 +382,8 @@ def render_quality(gmap, views: np.ndarray, truths: list[np.ndarray], config) ->
     return psnrs, ssims, pairs
 
 
-def novel_view_metrics(ctx, gmap) -> tuple[list, list]:
+def novel_view_metrics(ctx: RunContext, gmap) -> tuple[list, list]:
     """PSNR and SSIM of the 3DGS map on the held-out test views; returns (metrics, [(rendered, truth) images])."""
-    from scanfleet.metrics import Metric
-
     views, truths = held_out_truth(ctx.scene, ctx.config, ctx.capture.source.renderer)
     psnrs, ssims, pairs = render_quality(gmap, views, truths, ctx.config)
     metrics = [
@@ -385,8 +397,6 @@ def novel_view_metrics(ctx, gmap) -> tuple[list, list]:
 
 def save_view_pairs(pairs: list, folder, limit: int = 4) -> None:
     """Write rendered | ground-truth PNGs of the first few test views."""
-    from pathlib import Path
-
     from PIL import Image
 
     folder = Path(folder)

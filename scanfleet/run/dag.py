@@ -1,0 +1,194 @@
+"""The iteration DAG as data: every cached stage declared once, in the order a run walks them.
+
+A `StageSpec` names a stage's inputs (artifacts of earlier stages, `stage.artifact`, or values from
+outside the store in angle brackets), its outputs (artifacts with a schema in `scanfleet.schema`),
+the config sections whose values join its cache key and the code modules whose source does. The
+stage wrappers (`scanfleet.run.perception`, `scanfleet.run.planning`) build their cache keys from
+these declarations only, so a definition a stage depends on cannot be left out of its key.
+`render_text`, `render_dot` and `render_mermaid` draw the DAG (`scanfleet dag`, the README).
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+from dataclasses import dataclass
+from types import ModuleType
+
+from scanfleet.config import RunConfig
+from scanfleet.store import code_version
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """One cached stage: what it reads and writes, and what makes its cache key."""
+
+    name: str
+    inputs: tuple[str, ...]
+    """Artifacts it reads (`stage.artifact`), or outside values (`<name>`)."""
+    outputs: tuple[str, ...]
+    """Artifacts it always writes (each has a schema in scanfleet.schema)."""
+    config_sections: tuple[str, ...]
+    """RunConfig sections whose values join the cache key."""
+    code: tuple[str, ...]
+    """Modules whose source joins the cache key."""
+    optional_outputs: tuple[str, ...] = ()
+    """Artifacts it writes only in some configurations (a baseline's, MS3DSR's state, POIs)."""
+    floor_z: bool = False
+    """The scene's floor height joins the cache key (the planner's stages read it)."""
+    when: str = "always"
+    """When the stage runs in an iteration (documentation, drawn by `scanfleet dag`)."""
+
+    def config_json(self, config: RunConfig, floor_z: float | None = None) -> str:
+        """Canonical JSON of the stage's config sections (one section alone: that section's JSON)."""
+        if len(self.config_sections) == 1 and not self.floor_z:
+            return config.section_json(self.config_sections[0])
+        data = {s: config.section_json(s) for s in self.config_sections}
+        if self.floor_z:
+            data["floor_z"] = float(floor_z)
+        return json.dumps(data, sort_keys=True)
+
+    def code_version(self) -> str:
+        """Hash of the source of the stage's code modules."""
+        return code_version(*(code_module(name) for name in self.code))
+
+    def all_outputs(self) -> tuple[str, ...]:
+        """Outputs, the optional ones included."""
+        return self.outputs + self.optional_outputs
+
+
+def code_module(name: str) -> ModuleType:
+    """The module of a declared code dependency."""
+    return importlib.import_module(name)
+
+
+# The baselines' code and sections join the keys of the planner stages whatever the method: their
+# config sections are tiny and their modules rarely change, and a key that depends on which
+# method runs would again be a second channel for the method's definition.
+_PLANNER_CODE = ("scanfleet.run.planning",)
+
+STAGES: tuple[StageSpec, ...] = (
+    StageSpec("ingest", ("<capture views>", "<frame source>"), ("viewpoints", "frames"), ("ingest",),
+              ("scanfleet.stages.ingest", "scanfleet.frames")),
+    StageSpec("update_tsdf", ("ingest.frames", "update_tsdf.tsdf_voxels (previous iteration)"),
+              ("tsdf_voxels", "occupancy_cells"), ("tsdf", "occupancy"),
+              ("scanfleet.stages.tsdf", "scanfleet.stages.occupancy")),
+    StageSpec("update_gaussians", ("ingest.frames", "prune.gaussians | update_gaussians.gaussians (previous)",
+                                   "update_gaussians.occupied_voxels (previous)"),
+              ("gaussians", "occupied_voxels", "training_log"), ("gaussians", "uncertainty"),
+              ("scanfleet.stages.gaussians.update", "scanfleet.stages.gaussians.uncertainty", "scanfleet.run.perception"),
+              when="gaussians.enabled"),
+    StageSpec("prune", ("update_gaussians.gaussians", "update_tsdf.tsdf_voxels"), ("gaussians", "prune_log"), ("prune",),
+              ("scanfleet.stages.gaussians.prune", "scanfleet.run.perception"),
+              when="gaussians.enabled and prune.every_frames frames since the last pass"),
+    StageSpec("segment", ("ingest.frames", "update_gaussians.occupied_voxels | update_tsdf.tsdf_voxels",
+                          "segment.segment_state_instances (previous)", "segment.segment_instance_voxels (previous)"),
+              ("segment_instances", "segment_instance_points", "segment_rec_instances", "segment_instance_voxels",
+               "segment_state_instances", "surface_points"), ("segment",),
+              ("scanfleet.stages.segment", "scanfleet.stages.proposals", "scanfleet.run.perception"),
+              when="a scene's detector or segment.proposer='clip'"),
+    StageSpec("generate_tasks", ("update_tsdf.occupancy_cells", "<robots>", "plan_paths.tours (previous)",
+                                 "generate_tasks.frontier_cells (previous)", "update_gaussians.occupied_voxels",
+                                 "segment.segment_instances", "segment.surface_points"),
+              ("frontiers", "tasks", "frontier_cells", "frontier_clusters", "planning_times"),
+              ("frontiers", "esdf", "tasks", "robot", "sensor", "recon_tasks", "acams", "ms3dsr"),
+              ("scanfleet.stages.frontiers", "scanfleet.stages.tasks", "scanfleet.stages.esdf", "scanfleet.stages.recon_tasks",
+               "scanfleet.stages.acams", "scanfleet.stages.ms3dsr", *_PLANNER_CODE),
+              optional_outputs=("pois", "surface_elements", "surface_element_visits"), floor_z=True, when="planning"),
+    StageSpec("assign_modes", ("generate_tasks.tasks", "<robots>", "update_tsdf.occupancy_cells"),
+              ("modes", "planning_times"), ("modes", "esdf", "paths", "robot"),
+              ("scanfleet.stages.modes", "scanfleet.stages.esdf", *_PLANNER_CODE), floor_z=True, when="planning"),
+    StageSpec("cluster", ("generate_tasks.tasks", "assign_modes.modes", "<robots>", "update_tsdf.occupancy_cells"),
+              ("assignment", "planning_times"), ("cluster", "esdf", "paths", "robot", "improved_kmeans", "acams", "ms3dsr"),
+              ("scanfleet.stages.cluster", "scanfleet.stages.improved_kmeans", "scanfleet.stages.baselines",
+               "scanfleet.stages.acams", "scanfleet.stages.ms3dsr", "scanfleet.stages.esdf", *_PLANNER_CODE),
+              optional_outputs=("modes",), floor_z=True, when="planning"),
+    StageSpec("plan_paths", ("generate_tasks.tasks", "cluster.assignment", "<robots>", "update_tsdf.occupancy_cells"),
+              ("tours", "trajectories", "next_views", "robots", "planning_times"), ("paths", "esdf", "robot", "bspline"),
+              ("scanfleet.stages.paths", "scanfleet.stages.trajectories", "scanfleet.stages.bspline", *_PLANNER_CODE),
+              floor_z=True, when="planning"),
+)
+"""The cached stages of one iteration, in the order the run walks them."""
+
+STAGE = {spec.name: spec for spec in STAGES}
+
+OUTPUT_SCHEMA = {"next_views": "viewpoints"}
+"""Outputs stored under another artifact's schema (the next views are viewpoints)."""
+
+
+def stage(name: str) -> StageSpec:
+    """The declaration of a stage by name."""
+    return STAGE[name]
+
+
+def render_text() -> str:
+    """The DAG as plain text: per stage, when it runs, its inputs and outputs."""
+    lines = []
+    for spec in STAGES:
+        lines.append(f"{spec.name}  [{spec.when}]")
+        lines.append(f"  inputs:  {', '.join(spec.inputs)}")
+        outputs = list(spec.outputs) + [f"({o})" for o in spec.optional_outputs]
+        lines.append(f"  outputs: {', '.join(outputs)}")
+        lines.append(f"  config:  {', '.join(spec.config_sections)}")
+        lines.append(f"  code:    {', '.join(spec.code)}")
+    return "\n".join(lines)
+
+
+def edges() -> list[tuple[str, str, str]]:
+    """(from stage, to stage, artifact) for every declared input that names an earlier stage's artifact."""
+    names = set(STAGE)
+    out = []
+    for spec in STAGES:
+        for item in spec.inputs:
+            for alternative in item.split("|"):
+                ref = alternative.strip().split(" ")[0]
+                source, _, artifact = ref.partition(".")
+                if source in names and artifact and source != spec.name and (source, spec.name, artifact) not in out:
+                    out.append((source, spec.name, artifact))
+    return out
+
+
+def render_dot() -> str:
+    """The DAG as graphviz DOT text (stages as boxes, edges labelled with the artifact)."""
+    lines = ["digraph iteration {", "  rankdir=LR;", "  node [shape=box];"]
+    lines += [f'  {spec.name} [label="{spec.name}\\n[{spec.when}]"];' for spec in STAGES]
+    lines += [f'  {a} -> {b} [label="{artifact}"];' for a, b, artifact in edges()]
+    lines.append("}")
+    return "\n".join(lines)
+
+
+def render_mermaid() -> str:
+    """The DAG as a Mermaid flowchart (the README's diagram)."""
+    lines = ["flowchart LR"]
+    lines += [f"  {a} -->|{artifact}| {b}" for a, b, artifact in edges()]
+    return "\n".join(lines)
+
+
+def save_png(path) -> None:
+    """Draw the DAG to a PNG with matplotlib (stages in walk order, edges labelled with their artifact)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    columns = {"ingest": 0, "update_tsdf": 1, "update_gaussians": 1, "prune": 2, "segment": 2, "generate_tasks": 3,
+               "assign_modes": 4, "cluster": 5, "plan_paths": 6}
+    rows: dict[int, int] = {}
+    position = {}
+    for spec in STAGES:
+        col = columns.get(spec.name, max(columns.values()) + 1)
+        position[spec.name] = (col * 2.2, -rows.get(col, 0) * 1.4)
+        rows[col] = rows.get(col, 0) + 1
+    fig, ax = plt.subplots(figsize=(16, 4.5))
+    for a, b, artifact in edges():
+        (x0, y0), (x1, y1) = position[a], position[b]
+        ax.annotate("", xy=(x1 - 0.7, y1), xytext=(x0 + 0.7, y0), arrowprops={"arrowstyle": "->", "color": "0.4"})
+        ax.text((x0 + x1) / 2, (y0 + y1) / 2 + 0.1, artifact, fontsize=6, ha="center", color="0.3")
+    for name, (x, y) in position.items():
+        ax.text(x, y, name, ha="center", va="center", fontsize=9, bbox={"boxstyle": "round", "fc": "#e8f0fe", "ec": "#3367d6"})
+    ax.set_xlim(-1, max(x for x, _ in position.values()) + 1)
+    ax.set_ylim(min(y for _, y in position.values()) - 1, 1)
+    ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
