@@ -66,21 +66,14 @@ def scenes(export: Optional[str] = typer.Option(None, "--export", help="write th
     """List the built-in scenes, or export one's ground truth (mesh PLY and instances Parquet)."""
     _setup_logging(False)
     try:
-        from scanfleet.datasets.scenes import list_scenes, load_scene
+        from scanfleet.flows.local import export_scene, scene_summaries
 
         if export:
-            import pyarrow.parquet as pq
-
-            scene = load_scene(export, seed=seed)
-            out.mkdir(parents=True, exist_ok=True)
-            scene.export_mesh(out / f"{scene.name}_gt.ply")
-            pq.write_table(scene.instances_table(), out / f"{scene.name}_instances.parquet")
-            typer.echo(f"wrote {out / (scene.name + '_gt.ply')} and {out / (scene.name + '_instances.parquet')}")
+            mesh_path, table_path = export_scene(export, out, seed)
+            typer.echo(f"wrote {mesh_path} and {table_path}")
             return
-        for name in list_scenes():
-            scene = load_scene(name, seed=seed)
-            typer.echo(f"{name:10s} {scene.floor_area:6.1f} m^2  {len(scene.rooms):2d} rooms  "
-                       f"{scene.instances_table().num_rows:3d} instances")
+        for line in scene_summaries(seed):
+            typer.echo(line)
     except ScanfleetError as exc:
         _fail(exc)
 
@@ -98,7 +91,7 @@ def run(scene: Optional[str] = SceneOpt, robots: Optional[int] = RobotsOpt, pres
     """Run the reconstruction flow on a scene and print a summary."""
     _setup_logging(verbose)
     try:
-        from scanfleet.run.pipeline import resume_config
+        from scanfleet.flows.local import resume_config
 
         if resume:
             cfg = resume_config(out, resume)
@@ -158,23 +151,32 @@ def replay(paths: List[Path] = typer.Argument(..., help="ROS1 .bag files or ROS2
 
 def _run(cfg, out: Path, run_id: str | None, resume: bool, no_prefect: bool, viewer: str | None = None,
          viewer_save: Path | None = None) -> dict:
-    from scanfleet.run.pipeline import default_run_id, run_reconstruction
-    from scanfleet.viewer import check_viewer, make_viewer
+    from scanfleet.flows.local import default_run_id, run_inline
+    from scanfleet.viewer import check_viewer
 
     viewer = viewer or ("rerun" if viewer_save else None)
     check_viewer(viewer)  # a missing extra fails here, before the run starts
     options = {"kind": viewer, "name": run_id or default_run_id(cfg), "save": str(viewer_save) if viewer_save else None}
     if no_prefect:
-        observer = make_viewer(**options)
-        try:
-            summary = run_reconstruction(cfg, out, run_id, resume=resume, observer=observer)
-        finally:
-            if observer is not None:
-                observer.close()
-        return {**summary.__dict__, "run_dir": str(summary.run_dir)}
+        return run_inline(cfg, out, run_id, resume, options if viewer else None)
     from scanfleet.flows.reconstruct import reconstruct_flow
 
     return reconstruct_flow(cfg.to_dict(), str(out), run_id, resume, viewer=options if viewer else None)
+
+
+@app.command()
+def dag(fmt: str = typer.Option("text", "--format", help="text | dot (graphviz) | mermaid"),
+        png: Optional[Path] = typer.Option(None, "--png", help="also draw the DAG to this PNG file")) -> None:
+    """Print the iteration's cached stages with their inputs, outputs, config sections and code modules."""
+    _setup_logging(False)
+    try:
+        from scanfleet.flows.local import describe_dag
+
+        typer.echo(describe_dag(fmt, png))
+        if png is not None:
+            typer.echo(f"wrote {png}")
+    except ScanfleetError as exc:
+        _fail(exc)
 
 
 @app.command()
@@ -188,31 +190,13 @@ def record(dest: Path = typer.Argument(..., help="bag to write: a .bag file (ROS
     """Write simulated frames as a ROS bag with the Azure Kinect + T265 topics that `replay` reads."""
     _setup_logging(False)
     try:
-        from scanfleet.datasets.bag_writer import write_bag
+        from scanfleet.flows.local import capture_frames, record_bag, run_frames
 
         if run_id:
-            from scanfleet.frames import table_to_frames
-            from scanfleet.store import RunStore
-
-            store = RunStore(out, run_id)
-            store.read_manifest()
-            frames = []
-            for it in store.iterations():
-                ingested = store.outputs(it, "ingest")
-                if ingested is not None:
-                    frames += table_to_frames(ingested.table("frames"))
+            frames = run_frames(out, run_id)
         else:
-            from scanfleet.run.captures import scripted_capture
-
-            capture = scripted_capture(build_run_config(scene, robots, preset, seed, set_, config))
-            frames, index = [], 0
-            for it in range(len(capture.batches)):
-                batch = capture.frames(it, capture.views(it), index)
-                index += len(batch)
-                frames += batch
-        if not frames:
-            raise ScanfleetError("no frames to record")
-        path = write_bag(frames, dest, fmt, color_encoding=color_encoding, depth_encoding=depth_encoding)
+            frames = capture_frames(build_run_config(scene, robots, preset, seed, set_, config))
+        path = record_bag(frames, dest, fmt, color_encoding, depth_encoding)
         robots_seen = sorted({f.robot for f in frames})
         typer.echo(f"wrote {len(frames)} frames of robots {robots_seen} to {path}"
                    + (" (replay with --robots-from-namespaces)" if len(robots_seen) > 1 else ""))
@@ -230,7 +214,7 @@ def rerun_command(run_id: str = typer.Argument(..., help="the parent run"),
     _setup_logging(False)
     try:
         from scanfleet.config import parse_set_options
-        from scanfleet.run.rerun import rerun
+        from scanfleet.flows.local import rerun
 
         result = rerun(out, run_id, from_iter, stage, parse_set_options(set_ or []), new_id)
     except ScanfleetError as exc:
@@ -300,48 +284,10 @@ def export(run_id: str = typer.Argument(..., help="run id (folder name under --o
     """Write a finished run's TSDF mesh as PLY (and COLMAP / nerfstudio exports of its frames)."""
     _setup_logging(False)
     try:
-        import open3d as o3d
+        from scanfleet.flows.local import export_run
 
-        from scanfleet.stages.tsdf import tables_to_mesh
-        from scanfleet.store import RunStore, read_verified
-
-        store = RunStore(out, run_id)
-        store.read_manifest()
-        final = store.final_dir
-        if not (final / "mesh_vertices.parquet").is_file():
-            raise ScanfleetError(f"run {run_id} has no final mesh yet; finish it with `scanfleet run --resume {run_id}`")
-        mesh = tables_to_mesh(read_verified(final / "mesh_vertices.parquet", None), read_verified(final / "mesh_triangles.parquet", None))
-        dest = to or store.run_dir / "export"
-        dest.mkdir(parents=True, exist_ok=True)
-        o3d.io.write_triangle_mesh(str(dest / "tsdf_mesh.ply"), mesh)
-        typer.echo(f"wrote {dest / 'tsdf_mesh.ply'} ({len(mesh.vertices)} vertices, {len(mesh.triangles)} triangles)")
-        if (final / "gaussians.ply").is_file():
-            import shutil
-
-            shutil.copyfile(final / "gaussians.ply", dest / "gaussians.ply")
-            typer.echo(f"wrote {dest / 'gaussians.ply'} (standard 3DGS layout: SuperSplat and other viewers open it)")
-            if (final / "test_views").is_dir():
-                shutil.copytree(final / "test_views", dest / "test_views", dirs_exist_ok=True)
-                typer.echo(f"wrote rendered | ground-truth test views to {dest / 'test_views'}")
-        if colmap or nerfstudio:
-            import numpy as np
-
-            from scanfleet.datasets.colmap_io import export_colmap, export_nerfstudio
-            from scanfleet.frames import table_to_frames
-
-            frames = []
-            for it in store.iterations():
-                ingested = store.outputs(it, "ingest")
-                if ingested is not None:
-                    frames += table_to_frames(ingested.table("frames"))
-            points = np.asarray(mesh.vertices)
-            colors = (np.asarray(mesh.vertex_colors) * 255).round().astype(np.uint8) if mesh.has_vertex_colors() else None
-            if colmap:
-                export_colmap(frames, dest / "colmap", points=points, colors=colors)
-                typer.echo(f"wrote a COLMAP model of {len(frames)} images to {dest / 'colmap'}")
-            if nerfstudio:
-                export_nerfstudio(frames, dest / "nerfstudio", points=points, colors=colors)
-                typer.echo(f"wrote {dest / 'nerfstudio' / 'transforms.json'}")
+        for line in export_run(out, run_id, to, colmap, nerfstudio):
+            typer.echo(line)
     except ScanfleetError as exc:
         _fail(exc)
 
@@ -351,18 +297,17 @@ def inspect(run_id: str = typer.Argument(..., help="run id (folder name under --
     """Print a run's status, metrics and pictures."""
     _setup_logging(False)
     try:
-        from scanfleet.metrics import metrics_dict
-        from scanfleet.store import RunStore, read_verified
+        from scanfleet.inspect import Run
 
-        store = RunStore(out, run_id)
-        manifest = store.read_manifest()
+        run = Run(out, run_id)
+        manifest = run.manifest
         typer.echo(f"run {run_id}: {manifest.get('status')}, {manifest.get('iterations_done', 0)} iterations, "
                    f"{manifest.get('views_done', 0)} views; scene {manifest['config']['scene']}, {manifest['config']['robots']} robots")
-        metrics_path = store.final_dir / "metrics.parquet"
-        if metrics_path.is_file():
-            for name, value in metrics_dict(read_verified(metrics_path, None)).items():
+        if "metrics" in run.final_tables():
+            metrics = run.final_table("metrics").to_pydict()
+            for name, value in zip(metrics["name"], metrics["value"]):
                 typer.echo(f"  {name:28s} {value:.4g}")
-        for png in sorted(store.final_dir.glob("*.png")):
+        for png in (p for p in run.final_files() if p.suffix == ".png"):
             typer.echo(f"  picture: {png}")
     except ScanfleetError as exc:
         _fail(exc)

@@ -147,15 +147,6 @@ class ReplayConfig:
         _require(self.color_depth_tolerance_s > 0 and self.pose_tolerance_s > 0, "replay tolerances must be positive")
         _require(len(self.t265_to_camera) == 7, "replay.t265_to_camera needs 7 numbers: tx,ty,tz,qw,qx,qy,qz")
 
-    def bag_config(self):
-        """The bag reader's settings."""
-        from scanfleet.datasets.bag_config import BagConfig, Extrinsic
-
-        t = self.t265_to_camera
-        return BagConfig(robots_from_namespaces=self.robots_from_namespaces, t265_to_camera=Extrinsic(tuple(t[:3]), tuple(t[3:])),
-                         color_depth_tolerance_s=self.color_depth_tolerance_s, pose_tolerance_s=self.pose_tolerance_s,
-                         undistort=self.undistort)
-
 
 @dataclass(frozen=True)
 class IngestConfig:

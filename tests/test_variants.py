@@ -68,7 +68,7 @@ def test_variants_are_data_and_config_does_not_import_them():
     assert imported <= {"__future__", "dataclasses", "types", "typing", "scanfleet.errors"}
     config_imports = {getattr(node, "module", None) or alias.name for node in ast.walk(ast.parse((root / "config.py").read_text()))
                       if isinstance(node, (ast.Import, ast.ImportFrom)) for alias in node.names}
-    assert not any("variants" in str(name) for name in config_imports)
+    assert not any("variants" in str(name) or "bag_config" in str(name) for name in config_imports)
 
 
 def variant_config(name: str) -> RunConfig:

@@ -19,7 +19,8 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from scanfleet.config import RunConfig
+from scanfleet.config import ReplayConfig, RunConfig
+from scanfleet.datasets.bag_config import BagConfig, Extrinsic
 from scanfleet.datasets.bags import BagFrameSource, estimate_start_transforms, group_frames
 from scanfleet.datasets.scenes import load_scene
 from scanfleet.datasets.simulator import SimulatorSource, sweep_trajectory
@@ -94,6 +95,14 @@ def recorded_bounds(frames: list[Frame], margin: float = 0.5, stride: int = 8) -
     lo = np.percentile(allpts, 0.5, axis=0) - margin
     hi = np.percentile(allpts, 99.5, axis=0) + margin
     return np.stack([lo, hi])
+
+
+def bag_config(replay: ReplayConfig) -> BagConfig:
+    """The bag reader's settings from the replay config section."""
+    t = replay.t265_to_camera
+    return BagConfig(robots_from_namespaces=replay.robots_from_namespaces, t265_to_camera=Extrinsic(tuple(t[:3]), tuple(t[3:])),
+                     color_depth_tolerance_s=replay.color_depth_tolerance_s, pose_tolerance_s=replay.pose_tolerance_s,
+                     undistort=replay.undistort)
 
 
 def bag_replay_capture(paths: list[str], frames_per_iteration: int | None, iteration_seconds: float | None,
@@ -180,5 +189,5 @@ def build_capture(config: RunConfig):
         raise InputError("capture.source='replay' needs replay.paths (scanfleet replay PATH ...)")
     scene = load_scene(config.scene, seed=config.seed) if config.scene else None
     capture, _, _ = bag_replay_capture(list(rp.paths), rp.frames_per_iteration or None, rp.iteration_seconds or None,
-                                       rp.robots_from_namespaces, scene, rp.bag_config(), rp.estimate_start_transforms)
+                                       rp.robots_from_namespaces, scene, bag_config(rp), rp.estimate_start_transforms)
     return capture

@@ -80,8 +80,17 @@ def run_cached(ctx: RunContext, iteration: int, name: str, inputs: dict[str, str
     """Run the declared stage `name` through the store (cache key: its declared config sections and code, `inputs`), timed."""
     spec = stage_spec(name)
     floor_z = ctx.floor_z if spec.floor_z else None
+
+    def declared() -> tuple[dict[str, pa.Table], Any]:
+        tables, value = compute()
+        missing, extra = set(spec.outputs) - set(tables), set(tables) - set(spec.all_outputs())
+        if missing or extra:  # a wiring bug: the declaration in scanfleet.run.dag is what readers rely on
+            raise StoreError(f"stage {name} wrote {sorted(tables)}; scanfleet.run.dag declares {list(spec.outputs)} "
+                             f"(optional {list(spec.optional_outputs)}): missing {sorted(missing)}, undeclared {sorted(extra)}")
+        return tables, value
+
     return timed(ctx, iteration, name, lambda: run_stage(ctx.store, iteration, name, spec.config_json(ctx.config, floor_z),
-                                                         spec.code_version(), inputs, compute))
+                                                         spec.code_version(), inputs, declared))
 
 
 def timed(ctx: RunContext, iteration: int, stage: str, fn: Callable[[], StageOutputs]) -> StageOutputs:

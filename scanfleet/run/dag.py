@@ -134,17 +134,19 @@ def render_text() -> str:
     return "\n".join(lines)
 
 
-def edges() -> list[tuple[str, str, str]]:
-    """(from stage, to stage, artifact) for every declared input that names an earlier stage's artifact."""
+def edges() -> list[tuple[str, str, str, bool]]:
+    """(from stage, to stage, artifact, from the previous iteration) for every declared input naming a stage's artifact."""
     names = set(STAGE)
     out = []
     for spec in STAGES:
         for item in spec.inputs:
+            previous = "(previous" in item
             for alternative in item.split("|"):
                 ref = alternative.strip().split(" ")[0]
                 source, _, artifact = ref.partition(".")
-                if source in names and artifact and source != spec.name and (source, spec.name, artifact) not in out:
-                    out.append((source, spec.name, artifact))
+                edge = (source, spec.name, artifact, previous)
+                if source in names and artifact and source != spec.name and edge not in out:
+                    out.append(edge)
     return out
 
 
@@ -152,15 +154,15 @@ def render_dot() -> str:
     """The DAG as graphviz DOT text (stages as boxes, edges labelled with the artifact)."""
     lines = ["digraph iteration {", "  rankdir=LR;", "  node [shape=box];"]
     lines += [f'  {spec.name} [label="{spec.name}\\n[{spec.when}]"];' for spec in STAGES]
-    lines += [f'  {a} -> {b} [label="{artifact}"];' for a, b, artifact in edges()]
+    lines += [f'  {a} -> {b} [label="{artifact}"{", style=dashed" if previous else ""}];' for a, b, artifact, previous in edges()]
     lines.append("}")
     return "\n".join(lines)
 
 
 def render_mermaid() -> str:
-    """The DAG as a Mermaid flowchart (the README's diagram)."""
+    """The DAG as a Mermaid flowchart (the README's diagram; dashed: read from the previous iteration)."""
     lines = ["flowchart LR"]
-    lines += [f"  {a} -->|{artifact}| {b}" for a, b, artifact in edges()]
+    lines += [f"  {a} {'-.->' if previous else '-->'}|{artifact}| {b}" for a, b, artifact, previous in edges()]
     return "\n".join(lines)
 
 
@@ -180,9 +182,11 @@ def save_png(path) -> None:
         position[spec.name] = (col * 2.2, -rows.get(col, 0) * 1.4)
         rows[col] = rows.get(col, 0) + 1
     fig, ax = plt.subplots(figsize=(16, 4.5))
-    for a, b, artifact in edges():
+    for a, b, artifact, previous in edges():
         (x0, y0), (x1, y1) = position[a], position[b]
-        ax.annotate("", xy=(x1 - 0.7, y1), xytext=(x0 + 0.7, y0), arrowprops={"arrowstyle": "->", "color": "0.4"})
+        ax.annotate("", xy=(x1 - 0.7, y1), xytext=(x0 + 0.7, y0),
+                    arrowprops={"arrowstyle": "->", "color": "0.4", "linestyle": "--" if previous else "-",
+                                "connectionstyle": "arc3,rad=0.25" if previous else "arc3"})
         ax.text((x0 + x1) / 2, (y0 + y1) / 2 + 0.1, artifact, fontsize=6, ha="center", color="0.3")
     for name, (x, y) in position.items():
         ax.text(x, y, name, ha="center", va="center", fontsize=9, bbox={"boxstyle": "round", "fc": "#e8f0fe", "ec": "#3367d6"})

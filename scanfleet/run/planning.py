@@ -24,15 +24,16 @@ import pyarrow as pa
 from scanfleet.config import RunConfig
 from scanfleet.run.context import MapState, RunContext, ensure_maps, run_cached, table_hash
 from scanfleet.schema import empty_table, make_table
-from scanfleet.stages.acams import incompleteness_tasks
-from scanfleet.stages.baselines import ASSIGNMENTS, baseline_assignment
+from scanfleet.errors import InputError
+from scanfleet.stages.acams import acams_assignment, incompleteness_tasks
+from scanfleet.stages.baselines import ASSIGNMENTS, BaselineAssignment
 from scanfleet.stages.cluster import cluster_tasks
 from scanfleet.stages.esdf import Esdf, components_at, compute_esdf
 from scanfleet.stages.frontiers import (frontier_state_from_tables, frontier_state_tables, frontiers_table, record_visits,
                                         update_frontiers)
 from scanfleet.stages.improved_kmeans import cluster_by_mode
 from scanfleet.stages.modes import assign_modes
-from scanfleet.stages.ms3dsr import surface_element_tasks, update_element_visits, visits_dict, visits_table
+from scanfleet.stages.ms3dsr import ms3dsr_allocation, surface_element_tasks, update_element_visits, visits_dict, visits_table
 from scanfleet.stages.occupancy import OccupancyGrid
 from scanfleet.stages.paths import PathPlan, plan_paths
 from scanfleet.stages.recon_tasks import POIS, generate_reconstruction_tasks
@@ -149,12 +150,29 @@ def robot_modes(config: RunConfig, tasks: pa.Table, states: np.ndarray, reachabl
                         None if reachable is None else reachable[exp], None if reachable is None else reachable[rec]).modes
 
 
+def baseline_assignment(method: str, tasks: pa.Table, robot_states: np.ndarray, esdf: Esdf, config: RunConfig) -> BaselineAssignment:
+    """The task assignment of a baseline ('acams' or 'ms3dsr') for robots at robot_states (R, 5); T_colla in timings."""
+    t0 = time.perf_counter()
+    states = np.asarray(robot_states, float)
+    if states.size == 0:
+        raise InputError("a baseline assignment needs at least one robot; got zero robot states")
+    states = states.reshape(-1, 5)
+    if method == "acams":
+        out = acams_assignment(tasks, states, esdf, config.acams, config.paths, config.robot)
+    elif method == "ms3dsr":
+        out = ms3dsr_allocation(tasks, states, esdf, config.ms3dsr, config.paths, config.robot)
+    else:
+        raise InputError(f"unknown baseline assignment {method!r}; use one of {ASSIGNMENTS}")
+    out.timings["T_colla"] = time.perf_counter() - t0
+    return out
+
+
 def assign_tasks(config: RunConfig, tasks: pa.Table, modes: pa.Table | None, states: np.ndarray, esdf: Esdf,
                  reachable: np.ndarray | None) -> tuple[pa.Table, pa.Table | None]:
     """The assignment of `cluster.method` (per mode when modes.enabled), and a baseline's own modes (ACAMS) or None."""
     method = config.cluster.method
     if method in ASSIGNMENTS:  # a baseline's own assignment (scanfleet.stages.baselines)
-        out = baseline_assignment(method, tasks, states, esdf, config.acams, config.ms3dsr, config.paths, config.robot)
+        out = baseline_assignment(method, tasks, states, esdf, config)
         return out.assignment, out.modes
     if not config.modes.enabled and method == "plain":
         return cluster_tasks(tasks, states, config.cluster, reachable).assignment, None  # the baseline (V1-V4)

@@ -15,8 +15,6 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from scanfleet.config import RunConfig, apply_overrides, config_from_dict
 from scanfleet.errors import InputError, StoreError
 from scanfleet.run.captures import build_capture

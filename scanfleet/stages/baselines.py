@@ -1,4 +1,4 @@
-"""What the two re-implemented baseline planners share, and the entry point the loop's cluster stage calls.
+"""What the two re-implemented baseline planners share (the run's cluster stage dispatches to either by cluster.method).
 
 The paper compares its method with two multi-robot reconstruction planners that have no public code; both
 are re-implemented here from their papers (see the module docs of each for what is taken from the paper and
@@ -18,15 +18,13 @@ which `travel_cost_matrix` computes on the ESDF's traversable map.
 
 from __future__ import annotations
 
-import time
 from typing import NamedTuple
 
 import numpy as np
 import pyarrow as pa
 from scipy.sparse import csgraph
 
-from scanfleet.config import AcamsConfig, Ms3dsrConfig, PathConfig, RobotConfig
-from scanfleet.errors import InputError
+from scanfleet.config import PathConfig, RobotConfig
 from scanfleet.schema import empty_table, make_table
 from scanfleet.stages.esdf import Esdf, nearest_traversable, segments_on
 from scanfleet.stages.paths import GridGraph, build_grid_graph
@@ -111,25 +109,3 @@ class BaselineAssignment(NamedTuple):
     assignment: pa.Table
     modes: pa.Table | None
     timings: dict[str, float]
-
-
-def baseline_assignment(method: str, tasks: pa.Table, robot_states: np.ndarray, esdf: Esdf, acams_cfg: AcamsConfig,
-                        ms3dsr_cfg: Ms3dsrConfig, paths_cfg: PathConfig, robot_cfg: RobotConfig) -> BaselineAssignment:
-    """The task assignment of a baseline ('acams' or 'ms3dsr') for robots at robot_states (R, 5); T_colla in timings."""
-    t0 = time.perf_counter()
-    states = np.asarray(robot_states, float)
-    if states.size == 0:
-        raise InputError("a baseline assignment needs at least one robot; got zero robot states")
-    states = states.reshape(-1, 5)
-    if method not in ASSIGNMENTS:
-        raise InputError(f"unknown baseline assignment {method!r}; use one of {ASSIGNMENTS}")
-    if method == "acams":
-        from scanfleet.stages.acams import acams_assignment
-
-        out = acams_assignment(tasks, states, esdf, acams_cfg, paths_cfg, robot_cfg)
-    else:
-        from scanfleet.stages.ms3dsr import ms3dsr_allocation
-
-        out = ms3dsr_allocation(tasks, states, esdf, ms3dsr_cfg, paths_cfg, robot_cfg)
-    out.timings["T_colla"] = time.perf_counter() - t0
-    return out

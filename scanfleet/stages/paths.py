@@ -43,7 +43,7 @@ from scanfleet.schema import empty_table, make_table
 from scanfleet.stages.bspline import bspline_backend
 from scanfleet.stages.esdf import Esdf, nearest_traversable, segments_on
 from scanfleet.stages.robots import RobotModel
-from scanfleet.stages.trajectories import Leg, SampledTrajectory, TrajectoryBackend, polyline_backend, polyline_length
+from scanfleet.stages.trajectories import Leg, TrajectoryBackend, polyline_backend, polyline_length
 
 TRAJECTORY_BACKENDS = ("polyline", "bspline")
 """The values of paths.trajectory_backend."""

@@ -53,7 +53,7 @@ def test_changing_one_stage_config_recomputes_only_that_stage(tmp_path):
     rows = [r for r in _timings(second.run_dir) if not r["stage"].startswith("T_")]
     # the planner reads only the occupancy grid, which a TSDF setting does not change: its plans are reused;
     # the segmentation fuses onto the TSDF surface, so it depends on the TSDF and is recomputed
-    assert {r["stage"] for r in rows if r["cache_hit"]} == {"ingest", "generate_tasks", "cluster", "plan_paths"}
+    assert {r["stage"] for r in rows if r["cache_hit"]} == {"ingest", "generate_tasks", "assign_modes", "cluster", "plan_paths"}
     assert {r["stage"] for r in rows if not r["cache_hit"]} == {"update_tsdf", "segment"}
 
 
@@ -93,7 +93,8 @@ def test_changing_the_gaussian_training_recomputes_only_the_gaussian_branch(tmp_
     second = run_reconstruction(changed, tmp_path, progress=False)
     rows = [r for r in _timings(second.run_dir) if not r["stage"].startswith("T_")]
     # S for the segmentation is H_occ, which the 3DGS map's losses fill
-    assert {r["stage"] for r in rows if r["cache_hit"]} == {"ingest", "update_tsdf", "generate_tasks", "cluster", "plan_paths"}
+    assert {r["stage"] for r in rows if r["cache_hit"]} == {"ingest", "update_tsdf", "generate_tasks", "assign_modes", "cluster",
+                                                            "plan_paths"}
     assert {r["stage"] for r in rows if not r["cache_hit"]} == {"update_gaussians", "prune", "segment"}
     # V6's reconstruction tasks read the surface uncertainty U_gs, so its planner follows the 3DGS map
     v6 = build_config("smoke", overrides={"capture.view_budget": 40, "variant": "V6", "gaussians.steps": 10})
@@ -113,8 +114,7 @@ def test_full_method_v6_smoke_run_makes_reconstruction_tasks_modes_and_smooth_pa
     for it_dir in store_dirs:
         tasks = pq.read_table(it_dir / "generate_tasks" / "tasks.parquet")
         kinds |= set(tasks["kind"].to_pylist())
-        if (it_dir / "cluster" / "modes.parquet").is_file():
-            modes_seen |= set(pq.read_table(it_dir / "cluster" / "modes.parquet")["mode"].to_pylist())
+        modes_seen |= set(pq.read_table(it_dir / "assign_modes" / "modes.parquet")["mode"].to_pylist())  # its own stage
     assert "reconstruction" in kinds and "exploration" in kinds
     assert modes_seen, "the mode assignment wrote no modes"
     assert (store_dirs[-1] / "generate_tasks" / "pois.parquet").is_file()

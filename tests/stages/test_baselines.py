@@ -8,11 +8,13 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from scanfleet.config import AcamsConfig, EsdfConfig, FrontierConfig, Ms3dsrConfig, OccupancyConfig, PathConfig, ReconTaskConfig, RobotConfig, SensorConfig
+from scanfleet.config import (AcamsConfig, EsdfConfig, FrontierConfig, Ms3dsrConfig, OccupancyConfig, PathConfig,
+                              ReconTaskConfig, RobotConfig, RunConfig, SensorConfig)
 from scanfleet.configure import build_config
 from scanfleet.stages.acams import (EXPLORATION, RECONSTRUCTION, incomplete_points, incompleteness_scores,
                                     incompleteness_tasks, insertion_assignment, solve_mdmtsp)
-from scanfleet.stages.baselines import baseline_assignment, travel_cost_matrix
+from scanfleet.run.planning import baseline_assignment
+from scanfleet.stages.baselines import travel_cost_matrix
 from scanfleet.stages.esdf import compute_esdf
 from scanfleet.stages.ms3dsr import (greedy_allocation, surface_element_tasks, surface_elements, update_element_visits,
                                      visits_dict, visits_table)
@@ -167,7 +169,7 @@ def test_acams_assignment_tables_on_a_grid():
     esdf = compute_esdf(grid, EsdfConfig(), ROBOT, robots[:, :2])
     tasks = pa.table({"task_id": pa.array([0, 1, 1_000_000], pa.int64()), "kind": [EXPLORATION, EXPLORATION, RECONSTRUCTION],
                       "x": [1.0, 1.5, 3.5], "y": [2.0, 4.5, 1.5], "z": [1.0] * 3, "yaw": [0.0] * 3, "pitch": [0.0] * 3})
-    out = baseline_assignment("acams", tasks, robots, esdf, AcamsConfig(), Ms3dsrConfig(), PathConfig(), ROBOT)
+    out = baseline_assignment("acams", tasks, robots, esdf, RunConfig(robot=ROBOT))
     assert sorted(out.assignment["task_id"].to_pylist()) == [0, 1, 1_000_000]
     mode = dict(zip(out.modes["robot"].to_pylist(), out.modes["mode"].to_pylist()))
     kind = dict(zip(tasks["task_id"].to_pylist(), tasks["kind"].to_pylist()))
@@ -258,7 +260,7 @@ def test_ms3dsr_allocation_on_a_grid_assigns_reachable_viewpoints_only():
     robots = np.array([[1.0, 1.0, 1.0, 0, 0], [1.0, 5.0, 1.0, 0, 0]])
     esdf = compute_esdf(grid, EsdfConfig(), ROBOT, robots[:, :2])
     tasks = surface_element_tasks(grid, esdf, Ms3dsrConfig(), FrontierConfig(), 0.0, ROBOT, SENSOR).tasks
-    out = baseline_assignment("ms3dsr", tasks, robots, esdf, AcamsConfig(), Ms3dsrConfig(), PathConfig(), ROBOT)
+    out = baseline_assignment("ms3dsr", tasks, robots, esdf, RunConfig(robot=ROBOT))
     counts = np.bincount(out.assignment["robot"].to_numpy(), minlength=2)
     assert out.modes is None and list(counts) == [3, 3]  # each robot takes its next best views
     assert set(out.assignment["task_id"].to_pylist()) <= set(tasks["task_id"].to_pylist())
@@ -281,7 +283,8 @@ def test_each_baseline_runs_in_the_loop_on_the_tiny_scene(name, gaussians, tmp_p
     iters = sorted(summary.run_dir.glob("iter_*"))
     assigned = 0
     for it in iters:
-        for stage, names in (("generate_tasks", ("tasks", "planning_times")), ("cluster", ("assignment", "planning_times")),
+        for stage, names in (("generate_tasks", ("tasks", "planning_times")), ("assign_modes", ("modes", "planning_times")),
+                             ("cluster", ("assignment", "planning_times")),
                              ("plan_paths", ("tours", "trajectories", "next_views", "robots", "planning_times"))):
             for artifact in names:
                 assert (it / stage / f"{artifact}.parquet").is_file(), (it.name, stage, artifact)

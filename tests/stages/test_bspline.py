@@ -14,7 +14,8 @@ from scanfleet.stages.bspline import (
 from scanfleet.stages.esdf import compute_esdf
 from scanfleet.config import BsplineConfig
 from scanfleet.stages.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
-from scanfleet.stages.paths import Leg, SampledTrajectory, plan_paths, polyline_backend, trajectory_backend
+from scanfleet.stages.paths import plan_paths, trajectory_backend
+from scanfleet.stages.trajectories import Leg, SampledTrajectory, polyline_backend
 from scanfleet.stages.robots import RobotModel
 
 RES = 0.1
