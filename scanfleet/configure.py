@@ -10,7 +10,7 @@ from __future__ import annotations
 import difflib
 from typing import Any
 
-from scanfleet.config import PRESETS, RunConfig, apply_overrides, load_config_file
+from scanfleet.config import PRESETS, RunConfig, apply_overrides, config_from_dict, load_config_file
 from scanfleet.errors import ConfigError
 from scanfleet.variants import VARIANTS, variant_overrides
 
@@ -41,3 +41,27 @@ def build_config(preset: str = "default", config_file: str | None = None, overri
 def _suggest(word: str, options: list[str]) -> str:
     close = difflib.get_close_matches(word, options, n=1, cutoff=0.5)
     return f"; did you mean {close[0]!r}?" if close else f"; valid keys: {', '.join(sorted(options))}"
+
+
+NEW_VARIANT_FIELDS = ("tasks.source", "modes.enabled", "cluster.method")
+"""The config fields that a variant's name alone decided before variants became config values."""
+
+
+def stored_config(data: dict[str, Any]) -> RunConfig:
+    """The RunConfig of a run's stored config dict (its manifest), validated.
+
+    A run stored before the variants became config fields lacks NEW_VARIANT_FIELDS, and its recon_tasks.source was
+    read by nothing (the variant's name chose the reconstruction tasks): those are taken from the variant the run
+    names, so that resuming or re-running it plans as it did.
+    """
+    data = {section: dict(value) if isinstance(value, dict) else value for section, value in data.items()}
+    name = str(data.get("variant", "V6"))
+    old = any(isinstance(data.get(key.split(".")[0]), dict) and key.split(".")[1] not in data[key.split(".")[0]]
+              for key in NEW_VARIANT_FIELDS)
+    if old and name.strip().upper() in VARIANTS:
+        values = variant_overrides(name)
+        for key in (*NEW_VARIANT_FIELDS, "recon_tasks.source"):
+            section, field = key.split(".")
+            if isinstance(data.get(section), dict):
+                data[section][field] = values[key]
+    return config_from_dict(data)

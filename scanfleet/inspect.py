@@ -160,9 +160,9 @@ class Run:
     @cached_property
     def run_config(self):
         """The config as scanfleet.config.RunConfig (typed sections, e.g. `.occupancy`)."""
-        from scanfleet.config import config_from_dict
+        from scanfleet.configure import stored_config
 
-        return config_from_dict(self.config)
+        return stored_config(self.config)
 
     @property
     def status(self) -> str:

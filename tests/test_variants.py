@@ -145,3 +145,17 @@ def test_one_planning_iteration_of_each_baseline(name):
         assert set(plan.tasks["kind"].to_pylist()) == {"exploration"} and plan.modes is None
         assert min(ids) >= 2_000_000 and plan.assignment.num_rows <= 2 * 3
     assert plan.paths.next_views.num_rows > 0
+
+
+def test_a_run_stored_before_variants_were_fields_resumes_as_its_variant():
+    from scanfleet.configure import stored_config
+
+    old = build_config("smoke", overrides={"variant": "V1"}).to_dict()
+    for section, field in (("tasks", "source"), ("modes", "enabled"), ("cluster", "method")):
+        del old[section][field]
+    old["recon_tasks"]["source"] = "semantic"  # the old default, which V1 never read
+    config = stored_config(old)
+    assert (config.modes.enabled, config.cluster.method, config.tasks.source) == (False, "plain", "frontiers")
+    assert config.recon_tasks.source == "none"  # V1 made no reconstruction tasks, whatever the dead field said
+    current = build_config("smoke", overrides={"variant": "V1", "recon_tasks.source": "surface"})
+    assert stored_config(current.to_dict()) == current  # a run stored now reads back as it is

@@ -11,6 +11,7 @@ from prefect.cache_policies import NO_CACHE
 
 from scanfleet.config import config_from_dict
 from scanfleet.run.pipeline import RunSummary, run_reconstruction
+from scanfleet.viewer import make_viewer
 
 
 class PrefectExecutor:
@@ -33,8 +34,6 @@ class PrefectExecutor:
 def reconstruct_flow(config: dict, out_dir: str = "runs", run_id: str | None = None, resume: bool = False,
                      progress: bool = True, viewer: dict | None = None) -> dict:
     """Run or resume one reconstruction (with `viewer`: make_viewer's options); returns the run summary as a dict."""
-    from scanfleet.viewer import make_viewer
-
     observer = make_viewer(**viewer) if viewer else None
     try:
         summary: RunSummary = run_reconstruction(config_from_dict(config), out_dir, run_id, resume,

@@ -35,6 +35,8 @@ from prefect import flow
 from prefect.schedules import Cron, Interval
 from prefect.types.entrypoint import EntrypointType
 
+from scanfleet.config import config_from_dict, parse_set_options
+from scanfleet.configure import build_config
 from scanfleet.errors import ConfigError, InputError, ScanfleetError
 from scanfleet.store import atomic_write_json
 
@@ -79,9 +81,6 @@ def make_schedules(cron: str | Iterable[str] | None = None,
 
 def _config_dict(config: Any) -> dict[str, Any]:
     """A validated run config as a plain dict (from a RunConfig, a dict, or None for the default preset)."""
-    from scanfleet.config import config_from_dict
-    from scanfleet.configure import build_config
-
     if config is None:
         config = build_config("default")
     run_config = config if hasattr(config, "to_dict") else config_from_dict(dict(config))
@@ -315,9 +314,6 @@ def watch_bags(folder: str, out_dir: str = "runs", config: dict | None = None, r
 
 def main(argv: list[str] | None = None) -> None:
     """`python -m scanfleet.flows.serve`: build the run config from the usual options and serve."""
-    from scanfleet.config import parse_set_options
-    from scanfleet.configure import build_config
-
     parser = argparse.ArgumentParser(prog="python -m scanfleet.flows.serve", description=main.__doc__)
     parser.add_argument("--preset", default="default")
     parser.add_argument("--scene")

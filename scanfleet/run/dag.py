@@ -167,32 +167,41 @@ def render_mermaid() -> str:
 
 
 def save_png(path) -> None:
-    """Draw the DAG to a PNG with matplotlib (stages in walk order, edges labelled with their artifact)."""
+    """Draw the DAG to a PNG with matplotlib: stages left to right in walk order, one arrow per stage pair
+    labelled with its artifacts (dashed: read from the previous iteration)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    columns = {"ingest": 0, "update_tsdf": 1, "update_gaussians": 1, "prune": 2, "segment": 2, "generate_tasks": 3,
-               "assign_modes": 4, "cluster": 5, "plan_paths": 6}
-    rows: dict[int, int] = {}
-    position = {}
-    for spec in STAGES:
-        col = columns.get(spec.name, max(columns.values()) + 1)
-        position[spec.name] = (col * 2.2, -rows.get(col, 0) * 1.4)
-        rows[col] = rows.get(col, 0) + 1
-    fig, ax = plt.subplots(figsize=(16, 4.5))
+    layout = {"ingest": (0, 0), "update_tsdf": (2.5, 1.3), "update_gaussians": (2.5, -1.3), "prune": (5, -1.3),
+              "segment": (5, 1.3), "generate_tasks": (7.5, 0), "assign_modes": (10, 1.3), "cluster": (12.5, 0),
+              "plan_paths": (15, 0)}
+    position = {spec.name: layout.get(spec.name, (17.5, 0)) for spec in STAGES}
+    labels: dict[tuple[str, str, bool], list[str]] = {}
+    said: set[tuple[str, str]] = set()  # an artifact is named on the first arrow that carries it
     for a, b, artifact, previous in edges():
+        names = labels.setdefault((a, b, previous), [])
+        if (a, artifact) not in said:
+            names.append(artifact)
+            said.add((a, artifact))
+    fig, ax = plt.subplots(figsize=(18, 5))
+    for (a, b, previous), artifacts in labels.items():
         (x0, y0), (x1, y1) = position[a], position[b]
-        ax.annotate("", xy=(x1 - 0.7, y1), xytext=(x0 + 0.7, y0),
-                    arrowprops={"arrowstyle": "->", "color": "0.4", "linestyle": "--" if previous else "-",
-                                "connectionstyle": "arc3,rad=0.25" if previous else "arc3"})
-        ax.text((x0 + x1) / 2, (y0 + y1) / 2 + 0.1, artifact, fontsize=6, ha="center", color="0.3")
-    for name, (x, y) in position.items():
-        ax.text(x, y, name, ha="center", va="center", fontsize=9, bbox={"boxstyle": "round", "fc": "#e8f0fe", "ec": "#3367d6"})
-    ax.set_xlim(-1, max(x for x, _ in position.values()) + 1)
-    ax.set_ylim(min(y for _, y in position.values()) - 1, 1)
+        bend = 0.35 if previous else (0.12 if abs(x1 - x0) > 2.5 else 0.0)
+        ax.annotate("", xy=(x1, y1), xytext=(x0, y0),
+                    arrowprops={"arrowstyle": "-|>", "color": "0.55" if previous else "0.35", "shrinkA": 28, "shrinkB": 28,
+                                "linestyle": "--" if previous else "-", "connectionstyle": f"arc3,rad={bend}"})
+        ax.text((x0 + x1) / 2, (y0 + y1) / 2 + (0.45 if previous else 0.12), "\n".join(artifacts), fontsize=6.5,
+                ha="center", va="bottom", color="0.25")
+    for spec in STAGES:
+        x, y = position[spec.name]
+        ax.text(x, y, spec.name, ha="center", va="center",
+                fontsize=8.5, bbox={"boxstyle": "round,pad=0.4", "fc": "#e8f0fe", "ec": "#3367d6"})
+    ax.set_xlim(-1.2, max(x for x, _ in position.values()) + 1.2)
+    ax.set_ylim(-2.6, 2.6)
     ax.axis("off")
+    ax.set_title("one iteration: the cached stages of scanfleet.run.dag.STAGES", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -27,7 +27,8 @@ from tqdm.auto import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
 from scanfleet import __version__
-from scanfleet.config import RunConfig, config_from_dict
+from scanfleet.config import RunConfig
+from scanfleet.configure import stored_config
 from scanfleet.errors import StoreError
 from scanfleet.geometry import pose_to_viewpoint
 from scanfleet.metrics import (Metric, coverage, geometry_metrics, metrics_dict, metrics_table,
@@ -133,7 +134,7 @@ def open_run(config: RunConfig, out_dir: str | Path, run_id: str | None = None, 
 
 def resume_config(out_dir: str | Path, run_id: str) -> RunConfig:
     """The config saved in a run's manifest."""
-    return config_from_dict(RunStore(out_dir, run_id).read_manifest()["config"])
+    return stored_config(RunStore(out_dir, run_id).read_manifest()["config"])
 
 
 def _now() -> str:

@@ -397,8 +397,9 @@ def cluster_stage(ctx: RunContext, iteration: int, generated: StageOutputs, mode
     return run_cached(ctx, iteration, "cluster", inputs, compute)
 
 
-def plan_paths_stage(ctx: RunContext, iteration: int, generated: StageOutputs, clustered: StageOutputs, fused: StageOutputs,
-                     maps: MapState, planner: PlannerState, robots: pa.Table) -> StageOutputs:
+def plan_paths_stage(ctx: RunContext,
+                     iteration: int, generated: StageOutputs, clustered: StageOutputs, fused: StageOutputs, maps: MapState,
+                     planner: PlannerState, robots: pa.Table) -> StageOutputs:
     """Per robot an open ATSP tour over its tasks, the executed path (L_exec) and the views sampled along it."""
     inputs = {"tasks": generated.hashes["tasks"], "assignment": clustered.hashes["assignment"], "robots": table_hash(robots),
               "occupancy": fused.hashes["occupancy_cells"]}

@@ -15,7 +15,8 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from scanfleet.config import RunConfig, apply_overrides, config_from_dict
+from scanfleet.config import RunConfig, apply_overrides
+from scanfleet.configure import stored_config
 from scanfleet.errors import InputError, StoreError
 from scanfleet.run.captures import build_capture
 from scanfleet.run.context import RunContext, new_maps
@@ -53,7 +54,7 @@ def rerun(out_dir: str | Path, parent_id: str, iteration: int, stage: str, overr
         raise StoreError(f"run {parent_id} has no iteration {iteration}; it has {parent.iterations()}")
     if parent.marker(iteration, stage) is None:
         raise StoreError(f"run {parent_id} has no completed {stage} in iteration {iteration}")
-    config: RunConfig = apply_overrides(config_from_dict(manifest["config"]), overrides)
+    config: RunConfig = apply_overrides(stored_config(manifest["config"]), overrides)
     tag = json.dumps(overrides, sort_keys=True, default=str)
     run_id = run_id or f"{parent_id}-rerun-i{iteration}-{stage}-{hashlib.sha256(tag.encode()).hexdigest()[:6]}"
     child = open_run(config, out_dir, run_id, resume=RunStore(out_dir, run_id).exists())

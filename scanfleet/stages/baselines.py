@@ -31,7 +31,7 @@ from scanfleet.stages.paths import GridGraph, build_grid_graph
 from scanfleet.stages.robots import RobotModel
 
 ASSIGNMENTS = ("acams", "ms3dsr")
-"""The baselines' assignment methods (a Variant's `clustering`)."""
+"""The baselines' assignment methods (values of cluster.method)."""
 
 
 class TravelCosts(NamedTuple):
