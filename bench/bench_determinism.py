@@ -30,8 +30,8 @@ VARIANTS = {
 }
 RUN_SCRIPT = """
 import json, sys
-from scanfleet.config import build_config
-from scanfleet.pipeline import run_reconstruction
+from scanfleet.configure import build_config
+from scanfleet.run.pipeline import run_reconstruction
 config = build_config(sys.argv[1], overrides=json.loads(sys.argv[2]))
 summary = run_reconstruction(config, sys.argv[3], run_id="run", progress=False)
 print(json.dumps(summary.metrics))

@@ -20,7 +20,7 @@ def test_blas_runs_on_one_thread_inside_and_the_old_limit_returns_after():
 
 
 def test_the_run_entry_point_is_wrapped():
-    from scanfleet.pipeline import run_reconstruction
+    from scanfleet.run.pipeline import run_reconstruction
 
     seen = deterministic(_blas_threads)()
     assert seen <= {1}

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from scanfleet.config import build_config
+from scanfleet.configure import build_config
 from scanfleet.datasets.scenes import box_room, load_scene
 from scanfleet.evaluation.observable import (ObservableSettings, compute_observable, observable_ground_truth,
                                              reachable_stations)
@@ -56,7 +56,7 @@ def test_held_out_views_are_fixed_per_scene(tmp_path):
 
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory):
-    from scanfleet.pipeline import run_reconstruction
+    from scanfleet.run.pipeline import run_reconstruction
 
     config = build_config("smoke", overrides={"gaussians.enabled": False})
     return config, run_reconstruction(config, tmp_path_factory.mktemp("runs"), progress=False)

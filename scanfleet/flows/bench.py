@@ -43,14 +43,15 @@ from typing import Any, Iterable
 from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
 
-from scanfleet.config import build_config, config_from_dict
+from scanfleet.config import config_from_dict
+from scanfleet.configure import build_config
 from scanfleet.errors import ConfigError, ScanfleetError
 from scanfleet.flows.bench_report import (COMPARISON_KEYS, COMPARISON_METHODS, EXTRA_METRICS,  # noqa: F401
-                                               METRIC_COLUMNS, MetricColumn, aggregate, cell_path, curve_every_views,
-                                               not_applicable_reason, paired_differences, read_cell, read_run_row,
-                                               run_status, run_table, summary_markdown, t_interval, variant_description,
-                                               write_bench_report, write_cell)
-from scanfleet.pipeline import default_run_id, run_reconstruction
+                                          METRIC_COLUMNS, MetricColumn, aggregate, cell_path, curve_every_views,
+                                          not_applicable_reason, paired_differences, read_cell, read_run_row,
+                                          run_status, run_table, summary_markdown, t_interval, variant_description,
+                                          write_bench_report, write_cell)
+from scanfleet.run.pipeline import default_run_id, run_reconstruction
 
 log = logging.getLogger(__name__)
 
@@ -70,7 +71,7 @@ def _canonical_variant(name: str) -> str:
 def variant_overrides(name: str) -> dict[str, Any]:
     """The config overrides that make a run the named variant (the `variant` field, on which the loop dispatches,
     and the variant's own settings, `scanfleet.config.variant_overrides`); ConfigError naming the available ones."""
-    from scanfleet.config import variant_overrides as config_variant_overrides
+    from scanfleet.variants import variant_overrides as config_variant_overrides
 
     key = _canonical_variant(name)
     available = available_variants()

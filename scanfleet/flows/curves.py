@@ -47,25 +47,18 @@ def _curve_key(manifest: dict, every_views: int, with_psnr: bool) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def _gaussians_from_table(table: pa.Table):
-    try:
-        from scanfleet.perception import gaussians_from_table
-    except ImportError:  # the wiring's modules moved under scanfleet.run
-        from scanfleet.run.perception import gaussians_from_table  # type: ignore[no-redef]
-    return gaussians_from_table(table)
-
-
 def quality_curve(out_dir: str | Path, run_id: str, every_views: int = 100, with_psnr: bool = True,
                   progress: bool = False) -> pa.Table:
     """The run's metrics after every `every_views` views (CURVE_COLUMNS; NaN where a metric does not apply), cached
     in the run's final/quality_curve.parquet."""
     from tqdm.auto import tqdm
 
-    from scanfleet.config import config_from_dict
+    from scanfleet.configure import stored_config
     from scanfleet.datasets.scenes import load_scene
     from scanfleet.errors import StoreError
     from scanfleet.evaluation.geometry import geometry_against_scene, scene_surfaces
     from scanfleet.metrics import metrics_dict, metrics_table
+    from scanfleet.run.perception import gaussians_from_table
     from scanfleet.stages.tsdf import TsdfMap
     from scanfleet.store import RunStore
 
@@ -79,7 +72,7 @@ def quality_curve(out_dir: str | Path, run_id: str, every_views: int = 100, with
         cached = pq.read_table(path)
         if (cached.schema.metadata or {}).get(b"curve_key", b"").decode() == key:
             return cached
-    config = config_from_dict(manifest["config"])
+    config = stored_config(manifest["config"])
     if not config.scene:
         raise StoreError(f"run {run_id} has no ground-truth scene: no quality curve")
     scene = load_scene(config.scene, seed=config.seed)
@@ -106,7 +99,7 @@ def quality_curve(out_dir: str | Path, run_id: str, every_views: int = 100, with
         if held_out is not None:
             last = store.outputs(it, "prune") or store.outputs(it, "update_gaussians")
             if last is not None:
-                psnr, psnr_obs = _image_scores(_gaussians_from_table(last.table("gaussians")), held_out, config)
+                psnr, psnr_obs = _image_scores(gaussians_from_table(last.table("gaussians")), held_out, config)
         values = {"iteration": it, "views": int(sum(views[:it + 1])), "coverage": coverage.get(it, float("nan")),
                   "psnr_db": psnr, "psnr_observable_db": psnr_obs}
         for c in CURVE_COLUMNS:

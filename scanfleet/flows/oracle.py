@@ -71,7 +71,7 @@ def oracle_ceiling(scene_name: str, config, out_dir: str | Path, folder: Path | 
     from scanfleet.datasets.scenes import load_scene
     from scanfleet.datasets.trajectory import Trajectory, write_trajectory
     from scanfleet.geometry import viewpoint_to_pose
-    from scanfleet.pipeline import run_reconstruction
+    from scanfleet.run.pipeline import run_reconstruction
     from scanfleet.store import atomic_write_json
 
     scene = load_scene(scene_name, seed=config.seed)
