@@ -31,10 +31,3 @@ def geometry_against_scene(reconstruction, scene, config, surfaces=None) -> list
                           "share of the ground-truth area a robot's camera can observe (the observable ground truth)"))
     return metrics
 
-
-def recall_of(metrics: list[Metric], name: str = "recall_observable") -> float:
-    """The value of one metric of a list (NaN when absent)."""
-    return next((float(x.value) for x in metrics if x.name == name), float("nan"))
-
-
-__all__ = ["geometry_against_scene", "scene_surfaces", "recall_of"]
