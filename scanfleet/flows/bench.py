@@ -268,7 +268,7 @@ def bench_flow(scenes: list[str], variants: list[str], seeds: list[int], preset:
             outcomes[run.run_id] = _left_alone(run.run_id)
         else:
             pending.append(run)
-    log.info("bench %s: %d runs, %d complete already, %d to run", name, len(runs), len(runs) - len(pending), len(pending))
+    log.info("bench %s: %d runs, %d complete already or kept in the results folder, %d to run", name, len(runs), len(runs) - len(pending), len(pending))
     failures: dict[str, str] = {}
     if pending:
         from prefect.futures import as_completed
