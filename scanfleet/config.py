@@ -490,11 +490,96 @@ class ClipProposerConfig:
 
 
 @dataclass(frozen=True)
+class PackagedProposerConfig:
+    """The `packaged` proposer: MobileSAM masks, SSD-MobileNetV2 COCO and EfficientNet-lite3 labels (weights from PyPI packages)."""
+
+    encoder_size: int = 512
+    """MobileSAM's input side (px, multiple of 64, <= 1024 as trained): the frame is resized so its long side is this.
+    512 costs about a third of 1024's 4 s per frame here and keeps box-prompted IoU above 0.99 on simple shapes."""
+    detector_min_score: float = 0.3
+    """SSD detections below this score are not used as box prompts."""
+    grid_points: int = 6
+    """Point prompts on a grid_points x grid_points grid (0: boxes only) find what the detector does not; a point
+    inside an already accepted mask is skipped."""
+    min_predicted_iou: float = 0.8
+    """A point-prompted mask is kept when MobileSAM's own IoU estimate reaches this ..."""
+    min_stability: float = 0.85
+    """... and its stability (area at logit > +1 over area at logit > -1) reaches this."""
+    min_mask_fraction: float = 0.01
+    """Masks smaller than this share of the image are dropped."""
+    max_mask_fraction: float = 0.9
+    """Masks larger than this share of the image are dropped (a whole-view mask says nothing)."""
+    duplicate_iou: float = 0.7
+    """A mask overlapping an already kept (higher-scored) one by this IoU is a duplicate."""
+    max_masks: int = 16
+    """At most this many masks per frame (by score)."""
+    detector_weight: float = 0.5
+    """Share of a box-prompted mask's label distribution that comes from its detection (the rest from the classifier)."""
+    structure_from_geometry: bool = True
+    """Label a mask 'wall', 'floor' or 'ceiling' when its depth is one large plane that is vertical / horizontal
+    below / above the camera (depth and pose only): neither packaged model knows these classes."""
+    structure_min_extent: float = 0.5
+    """m: the plane must span this much (5-95 % range of its points) in both in-plane directions."""
+    structure_confidence: float = 0.9
+    """The probability the geometric rule puts on its structure label."""
+    min_label_mass: float = 0.05
+    """A mask whose distribution puts less than this on matched ScanNet200 labels is not proposed (nothing known)."""
+    crop_padding: float = 0.1
+    """Context around a mask's box, as a share of its size, in the classifier's crop (outside the mask: the crop's mean colour)."""
+    match_similarity: float = 0.75
+    """Replaces segment.match_similarity with this proposer: its mask features are label mixtures, so two views of
+    one object agree less than the sim detector's (whose 0.9 was tuned on it)."""
+    merge_similarity: float = 0.75
+    """Replaces segment.merge_similarity with this proposer."""
+    threads: int = 0
+    """torch threads for MobileSAM (0: torch's default)."""
+
+    def validate(self) -> None:
+        _require(self.encoder_size % 64 == 0 and 256 <= self.encoder_size <= 1024,
+                 "segment.packaged.encoder_size must be a multiple of 64 in [256, 1024]")
+        _require(0 <= self.detector_min_score <= 1, "segment.packaged.detector_min_score must be in [0, 1]")
+        _require(0 <= self.grid_points <= 32, "segment.packaged.grid_points must be in [0, 32]")
+        for name in ("min_predicted_iou", "min_stability", "duplicate_iou", "detector_weight", "min_label_mass"):
+            _require(0 <= getattr(self, name) <= 1, f"segment.packaged.{name} must be in [0, 1]")
+        _require(0 <= self.min_mask_fraction < self.max_mask_fraction <= 1,
+                 "segment.packaged needs 0 <= min_mask_fraction < max_mask_fraction <= 1")
+        _require(self.max_masks >= 1, "segment.packaged.max_masks must be at least 1")
+        _require(self.crop_padding >= 0, "segment.packaged.crop_padding must be non-negative")
+        for name in ("match_similarity", "merge_similarity"):
+            _require(-1 <= getattr(self, name) <= 1, f"segment.packaged.{name} must be in [-1, 1]")
+        _require(self.threads >= 0, "segment.packaged.threads must be non-negative")
+        _require(self.structure_min_extent > 0 and 0 < self.structure_confidence <= 1,
+                 "segment.packaged needs structure_min_extent > 0 and structure_confidence in (0, 1]")
+
+
+PROPOSERS = ("auto", "sim", "packaged", "clip")
+KEYFRAME_POLICIES = ("auto", "all", "motion")
+OBJECTNESS_CONTROLS = ("observed", "shuffled", "uniform")
+
+
+@dataclass(frozen=True)
 class SegmentConfig:
     """Online 3D instance segmentation: 2D proposals fused onto the surface points S (OVIR-3D style)."""
 
-    proposer: str = "sim"
-    """'sim' (simulated detector from the renderer's instance ids) or 'clip' (image backend with local weights)."""
+    proposer: str = "auto"
+    """'sim' (simulated detector from the renderer's instance ids and categories: fast, but it is given the ground
+    truth), 'packaged' (MobileSAM + COCO detector + ImageNet classifier on the RGB image, weights from PyPI packages),
+    'clip' (image backend with local open_clip weights), or 'auto': 'sim' on built-in scenes and on meshes with
+    instance labels, 'packaged' on replayed recordings and on meshes without labels."""
+    keyframes: str = "auto"
+    """Which frames are segmented: 'all', 'motion' (a frame whose camera is within keyframe_translation and
+    keyframe_rotation_deg of an earlier keyframe adds no view and is skipped), 'auto' ('all' for the sim detector,
+    'motion' for the image proposers, whose cost is seconds per frame)."""
+    keyframe_translation: float = 0.5
+    """m: a keyframe's camera is at least this far from every earlier keyframe's ..."""
+    keyframe_rotation_deg: float = 30.0
+    """... or looks at least this many degrees away from it (the viewing directions' angle)."""
+    objectness_control: str = "observed"
+    """'observed' (the paper's C^1 from what was seen); controls that cut C^1 from the observations while keeping
+    the labels: 'shuffled' permutes the iteration's C^1 values among the instances (same distribution, so O_rec keeps
+    its size), 'uniform' draws each C^1 from U(0, 1); both seeded by (control_seed, iteration)."""
+    control_seed: int = 0
+    """Seed of the objectness control's draws."""
     voxel_size: float = 0.05
     """Edge (m) of the grid that keys instance points: instances own voxels, so S may change between iterations."""
     projection: str = "surface"
@@ -540,9 +625,22 @@ class SegmentConfig:
     """The simulated detector."""
     clip: ClipProposerConfig = field(default_factory=ClipProposerConfig)
     """The image backend."""
+    packaged: PackagedProposerConfig = field(default_factory=PackagedProposerConfig)
+    """The packaged-model proposer."""
+
+    def similarity_thresholds(self, proposer: str) -> tuple[float, float]:
+        """(match, merge) feature cosines for the resolved proposer ('packaged' has its own)."""
+        if proposer == "packaged":
+            return self.packaged.match_similarity, self.packaged.merge_similarity
+        return self.match_similarity, self.merge_similarity
 
     def validate(self) -> None:
-        _require(self.proposer in ("sim", "clip"), f"segment.proposer must be 'sim' or 'clip', not {self.proposer!r}")
+        _require(self.proposer in PROPOSERS, f"segment.proposer must be one of {', '.join(PROPOSERS)}, not {self.proposer!r}")
+        _require(self.keyframes in KEYFRAME_POLICIES, f"segment.keyframes must be one of {', '.join(KEYFRAME_POLICIES)}, not {self.keyframes!r}")
+        _require(self.keyframe_translation >= 0 and 0 <= self.keyframe_rotation_deg <= 180,
+                 "segment.keyframe_translation must be >= 0 and keyframe_rotation_deg in [0, 180]")
+        _require(self.objectness_control in OBJECTNESS_CONTROLS,
+                 f"segment.objectness_control must be one of {', '.join(OBJECTNESS_CONTROLS)}, not {self.objectness_control!r}")
         _require(0.005 <= self.voxel_size <= 0.5, "segment.voxel_size must be in [0.005, 0.5] m")
         _require(self.projection in ("surface", "nearest"), f"segment.projection must be 'surface' or 'nearest', not {self.projection!r}")
         _require(self.projection_radius > 0, "segment.projection_radius must be positive")
@@ -559,6 +657,7 @@ class SegmentConfig:
         _require(self.top_k >= 1, "segment.top_k must be at least 1")
         self.sim.validate()
         self.clip.validate()
+        self.packaged.validate()
 
 
 @dataclass(frozen=True)

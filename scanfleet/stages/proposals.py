@@ -39,6 +39,29 @@ floor and ceiling are detected like objects (OVIR-3D does the same with a generi
 except that their silhouette is not counted as hidden (they extend past every view, so truncation
 says nothing about them); `detect_structure=False` skips them. Instance ids with no category are ignored.
 
+`packaged` - real perception from models shipped in PyPI packages (see `scanfleet.models`)
+----------------------------------------------------------------------------------------
+Masks: MobileSAM prompted by every SSD-MobileNetV2 COCO detection's box (score >= `detector_min_score`),
+then by a `grid_points` x `grid_points` point grid for what the detector missed (a point already inside
+a kept mask is skipped; a point mask is kept when MobileSAM's predicted IoU and its stability are high
+enough). Masks outside [`min_mask_fraction`, `max_mask_fraction`] of the image and duplicates
+(IoU >= `duplicate_iou` with a better one) are dropped; at most `max_masks` per frame.
+
+Labels: the masked crop (outside the mask: the crop's mean colour) goes through EfficientNet-lite3
+(ImageNet-1k probabilities). Source classes are carried onto ScanNet200 by the stored table
+`scanfleet/data/label_map.tsv` (`scanfleet.models.label_map`: nearest ScanNet200 name by MiniLM
+cosine, matched from 0.8); an unmatched class keeps its probability out of the vocabulary. A
+box-prompted mask mixes its detection (probability = the score on the detection's matched label) with
+the classifier's at `detector_weight`. The result is a distribution q over the K labels with mass
+m = sum(q) <= 1; masks with m < `min_label_mass` are not proposed.
+
+Feature: f = normalise(q @ F_vocab + (1 - m) u), with u the unit mean of the vocabulary features: the
+label's text embedding when the models agree on one label, a mixture when they hesitate, pulled
+towards no label in particular by the mass they put outside the vocabulary. The segment stage fuses
+these features over views and computes C_i = softmax(50 cos(f_i, F_vocab)) exactly as on CLIP
+features, so objectness is whatever the models' confidence makes of it: nothing is calibrated to
+visibility. Score = MobileSAM's predicted IoU of the mask.
+
 `clip` - an image backend for real recordings
 ---------------------------------------------
 Masks are the connected regions between depth discontinuities (and strong colour edges) of the
@@ -62,7 +85,7 @@ from scipy import ndimage
 
 from scanfleet.errors import ConfigError, InputError
 from scanfleet.frames import Frame
-from scanfleet.config import ClipProposerConfig, SegmentConfig, SimDetectorConfig
+from scanfleet.config import ClipProposerConfig, PackagedProposerConfig, SegmentConfig, SimDetectorConfig
 from scanfleet.stages.vocabulary import Vocabulary, normalize_rows, vocabulary_from_encoder
 
 log = logging.getLogger(__name__)
@@ -152,7 +175,7 @@ class SimDetector:
         """Proposals of one simulator frame (needs `frame.instance`)."""
         if frame.instance is None:
             raise InputError(f"frame {frame.frame_index} of robot {frame.robot} has no instance image: the sim detector "
-                             "works on simulator frames only; use segment.proposer='clip' for recordings")
+                             "works on simulator frames only; use segment.proposer='packaged' for recordings")
         cfg = self.cfg
         inst = np.asarray(frame.instance)
         h, w = inst.shape
@@ -453,13 +476,218 @@ class ClipProposer:
         return t[0].numpy().transpose(1, 2, 0)
 
 
+# -- packaged -------------------------------------------------------------------------------------
+
+
+def masked_crop(rgb: np.ndarray, mask: np.ndarray, padding: float) -> np.ndarray:
+    """(h, w, 3) uint8 crop of the mask's padded box; pixels outside the mask get the mask's mean colour."""
+    rows, cols = np.nonzero(mask)
+    h, w = mask.shape
+    pr = int(np.ceil(padding * (rows.max() - rows.min() + 1)))
+    pc = int(np.ceil(padding * (cols.max() - cols.min() + 1)))
+    r0, r1 = max(0, rows.min() - pr), min(h, rows.max() + pr + 1)
+    c0, c1 = max(0, cols.min() - pc), min(w, cols.max() + pc + 1)
+    crop = np.asarray(rgb[r0:r1, c0:c1])
+    inside = mask[r0:r1, c0:c1]
+    mean = crop[inside].mean(axis=0)
+    return np.where(inside[..., None], crop, np.rint(mean)).astype(np.uint8)
+
+
+def mask_iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(n, H, W) and (m, H, W) bool masks -> (n, m) IoU."""
+    fa = a.reshape(len(a), -1).astype(np.float32)
+    fb = b.reshape(len(b), -1).astype(np.float32)
+    inter = fa @ fb.T
+    union = fa.sum(1)[:, None] + fb.sum(1)[None, :] - inter
+    return np.where(union > 0, inter / np.maximum(union, 1), 0.0)
+
+
+@dataclass(frozen=True)
+class LabelledMask:
+    """A packaged-model mask before it becomes a Proposal: mask (H, W), distribution q (K,), mass, score, source."""
+
+    mask: np.ndarray
+    distribution: np.ndarray
+    score: float
+    source: str  # 'box' (a detection prompted it) or 'point'
+    coco_id: int = 0
+
+
+class PackagedProposer:
+    """MobileSAM masks labelled by the packaged COCO detector and ImageNet classifier (model in the module docstring)."""
+
+    def __init__(self, vocab: Vocabulary, cfg: PackagedProposerConfig | None = None):
+        from scanfleet.models.label_map import label_map
+
+        self.vocab = vocab
+        self.cfg = cfg or PackagedProposerConfig()
+        self.cfg.validate()
+        table = label_map()
+        self._coco = table.projection("coco", 91, vocab.labels)
+        self._imagenet = table.projection("imagenet", 1000, vocab.labels)
+        self._generic = normalize_rows(vocab.features.astype(np.float64).mean(axis=0)[None])[0]
+        self._predictor = None
+        self.masks_dropped_unlabelled = 0
+
+    @property
+    def predictor(self):
+        """MobileSAM at the configured encoder size (loaded on first use)."""
+        if self._predictor is None:
+            from scanfleet.models.mobile_sam import MobileSamPredictor, load_mobile_sam
+
+            self._predictor = MobileSamPredictor(self.cfg.encoder_size, load_mobile_sam(self.cfg.threads))
+        return self._predictor
+
+    def identity(self) -> str:
+        import json
+
+        from scanfleet.models import packages
+        from scanfleet.models.label_map import TABLE_PATH
+
+        files = [f.identity() for f in (packages.MOBILE_SAM, packages.SSD_GRAPH, packages.EFFICIENTNET)]
+        return json.dumps({"proposer": "packaged", "cfg": self.cfg.__dict__, "vocab": self.vocab.model_id, "files": files,
+                           "label_map": packages.file_sha256(TABLE_PATH)}, sort_keys=True, default=str)
+
+    def labelled_masks(self, frame: Frame) -> list[LabelledMask]:
+        """The frame's masks with their ScanNet200 label distributions (see the module docstring)."""
+        from scanfleet.models.classifier import classify
+        from scanfleet.models.detector import detect
+
+        cfg = self.cfg
+        rgb = np.asarray(frame.rgb)
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+            raise InputError(f"frame {frame.frame_index} of robot {frame.robot}: the packaged proposer needs (H, W, 3) uint8 RGB, "
+                             f"got {rgb.shape} {rgb.dtype}")
+        h, w = rgb.shape[:2]
+        dets = detect(rgb, cfg.detector_min_score)
+        sam = self.predictor
+        sam.set_image(rgb)
+        masks, scores, sources, coco = [], [], [], []
+        det_score: dict[int, float] = {}
+        if dets:
+            pred = sam.predict(boxes=np.array([d.box for d in dets], np.float32))
+            masks += list(pred.masks)
+            scores += [float(x) for x in pred.iou]
+            sources += ["box"] * len(dets)
+            coco += [d.coco_id for d in dets]
+            det_score = {i: d.score for i, d in enumerate(dets)}
+        if cfg.grid_points > 0:
+            g = (np.arange(cfg.grid_points) + 0.5) / cfg.grid_points
+            gx, gy = np.meshgrid(g * w, g * h)
+            pts = np.stack([gx.ravel(), gy.ravel()], axis=1)
+            if masks:
+                covered = np.any(np.stack(masks), axis=0)
+                pts = pts[~covered[np.clip(pts[:, 1].astype(int), 0, h - 1), np.clip(pts[:, 0].astype(int), 0, w - 1)]]
+            if len(pts):
+                pred = sam.predict(points=pts[:, None, :], multimask=True)
+                keep = (pred.iou >= cfg.min_predicted_iou) & (pred.stability >= cfg.min_stability)
+                for i in np.flatnonzero(keep):
+                    masks.append(pred.masks[i])
+                    scores.append(float(pred.iou[i]))
+                    sources.append("point")
+                    coco.append(0)
+        if not masks:
+            return []
+        stack = np.stack(masks)
+        area = stack.reshape(len(stack), -1).mean(axis=1)
+        order = [i for i in np.argsort(-np.asarray(scores), kind="stable")
+                 if cfg.min_mask_fraction <= area[i] <= cfg.max_mask_fraction]
+        kept: list[int] = []
+        for i in order:
+            if kept and mask_iou_matrix(stack[i:i + 1], stack[kept]).max() >= cfg.duplicate_iou:
+                continue
+            kept.append(i)
+            if len(kept) >= cfg.max_masks:
+                break
+        if not kept:
+            return []
+        probs = classify([masked_crop(rgb, stack[i], cfg.crop_padding) for i in kept])
+        out = []
+        for j, i in enumerate(kept):
+            q = probs[j].astype(np.float64) @ self._imagenet
+            if sources[i] == "box":
+                det = self._coco[coco[i]] * det_score[i]
+                q = cfg.detector_weight * det + (1.0 - cfg.detector_weight) * q
+            if cfg.structure_from_geometry:
+                structure = self._structure_label(frame, stack[i])
+                if structure is not None:
+                    q = np.zeros_like(q)
+                    q[structure] = cfg.structure_confidence
+            out.append(LabelledMask(stack[i], q, scores[i], sources[i], coco[i]))
+        return out
+
+    def _structure_label(self, frame: Frame, mask: np.ndarray) -> int | None:
+        """The vocabulary row of 'wall', 'floor' or 'ceiling' when the mask's depth is one large plane, else None.
+
+        Uses only the frame's depth and pose (gravity is world -z): a plane whose normal is within 15 degrees of
+        vertical is floor below the camera and ceiling above it; within 15 degrees of horizontal it is a wall. It
+        must span at least structure_min_extent metres (5-95 % range) in its two in-plane directions and hold most
+        of the mask (75 % of its points within 5 cm of the plane: masks bleed a little onto their neighbours)."""
+        from scanfleet.geometry import backproject
+
+        cfg = self.cfg
+        depth = np.where(mask, np.asarray(frame.depth, np.float32), 0.0)
+        pts, _ = backproject(depth, frame.intrinsics, frame.pose)
+        if len(pts) < 30:
+            return None
+        inliers = pts
+        for _ in range(3):  # refit on the inliers: a mask that bleeds onto a neighbour must not tilt the plane
+            centre = np.median(inliers, axis=0)
+            _, evecs = np.linalg.eigh(np.cov((inliers - centre).T))
+            normal = evecs[:, 0]
+            inliers = pts[np.abs((pts - centre) @ normal) <= 0.05]
+            if len(inliers) < 0.75 * len(pts):
+                return None
+        in_plane = (inliers - centre) @ evecs[:, 1:]
+        span = np.percentile(in_plane, 95, axis=0) - np.percentile(in_plane, 5, axis=0)
+        if span.min() < cfg.structure_min_extent:
+            return None
+        nz = abs(float(normal[2]))
+        if nz > np.cos(np.radians(15)):
+            name = "floor" if inliers[:, 2].mean() < frame.pose[2, 3] else "ceiling"
+        elif nz < np.sin(np.radians(15)):
+            name = "wall"
+        else:
+            return None
+        return self.vocab.index(name) if name in self.vocab.labels else None
+
+    def feature(self, distribution: np.ndarray) -> np.ndarray:
+        """(K,) distribution with mass m <= 1 -> (D,) unit feature normalise(q @ F_vocab + (1 - m) u)."""
+        q = np.asarray(distribution, np.float64)
+        mass = float(np.clip(q.sum(), 0.0, 1.0))
+        return normalize_rows((q @ self.vocab.features.astype(np.float64) + (1.0 - mass) * self._generic)[None])[0]
+
+    def propose(self, frame: Frame) -> list[Proposal]:
+        """Proposals of one RGB frame: MobileSAM masks with label-mixture features, score = predicted IoU."""
+        out = []
+        for lm in self.labelled_masks(frame):
+            if lm.distribution.sum() < self.cfg.min_label_mass:
+                self.masks_dropped_unlabelled += 1
+                continue
+            out.append(Proposal(lm.mask, self.feature(lm.distribution), float(np.clip(lm.score, 0.05, 1.0))))
+        return out
+
+
+def resolve_proposer(cfg: SegmentConfig, has_scene_labels: bool, replay: bool) -> str:
+    """The proposer 'auto' stands for: 'sim' on a scene with instance labels, 'packaged' on replays and unlabelled meshes."""
+    if cfg.proposer != "auto":
+        return cfg.proposer
+    return "packaged" if replay or not has_scene_labels else "sim"
+
+
 def make_proposer(cfg: SegmentConfig, vocab: Vocabulary | None = None, category_of: Mapping[int, str] | None = None,
                   encoder: ImageTextEncoder | None = None) -> Proposer:
-    """The configured proposer: 'sim' needs the vocabulary and the scene's {instance id: category}; 'clip' its weights."""
-    if cfg.proposer == "sim":
+    """The configured proposer: 'sim' needs the vocabulary and the scene's {instance id: category}; 'packaged' the
+    vocabulary; 'clip' its weights. 'auto' becomes 'sim' when categories are given, else 'packaged'."""
+    name = resolve_proposer(cfg, bool(category_of), replay=False)
+    if name == "packaged":
+        if vocab is None:
+            raise ConfigError("segment.proposer='packaged' needs the vocabulary")
+        return PackagedProposer(vocab, cfg.packaged)
+    if name == "sim":
         if vocab is None or category_of is None:
             raise ConfigError("segment.proposer='sim' needs the vocabulary and the scene's instance categories")
         return SimDetector(vocab, category_of, cfg.sim)
-    if cfg.proposer == "clip":
+    if name == "clip":
         return ClipProposer(cfg.clip, encoder)
-    raise ConfigError(f"segment.proposer must be 'sim' or 'clip', not {cfg.proposer!r}")
+    raise ConfigError(f"segment.proposer must be 'auto', 'sim', 'packaged' or 'clip', not {cfg.proposer!r}")
