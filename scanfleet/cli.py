@@ -346,9 +346,23 @@ def export(run_id: str = typer.Argument(..., help="run id (folder name under --o
 
 
 @app.command()
-def inspect(run_id: str = typer.Argument(..., help="run id (folder name under --out)"), out: Path = OutOpt) -> None:
-    """Print a run's status, metrics and pictures."""
+def inspect(run_id: str = typer.Argument(..., help="run id (folder name under --out)"), out: Path = OutOpt,
+            query: str = typer.Option("", "--query", help="rank the run's 3D instances by text similarity, e.g. 'office chair'"),
+            top: int = typer.Option(10, "--top", help="instances listed by --query")) -> None:
+    """Print a run's status, metrics and pictures (with --query: its instances ranked by similarity to a phrase)."""
     _setup_logging(False)
+    if query:
+        try:
+            from scanfleet.inspect import Run, query_instances
+
+            ranked = query_instances(Run(out, run_id), query, top)
+            typer.echo(f"run {run_id}: instances ranked by similarity to {query!r}")
+            for row in ranked.itertuples(index=False):
+                typer.echo(f"  {row.rank:3d}  {row.similarity:6.3f}  instance {row.instance_id:4d}  {row.label:20s} "
+                           f"C1 {row.objectness:.2f}  {row.point_count:6d} points  at ({row.cx:.2f}, {row.cy:.2f}, {row.cz:.2f}) m")
+        except ScanfleetError as exc:
+            _fail(exc)
+        return
     try:
         from scanfleet.metrics import metrics_dict
         from scanfleet.store import RunStore, read_verified

@@ -498,9 +498,9 @@ class PackagedProposerConfig:
     512 costs about a third of 1024's 4 s per frame here and keeps box-prompted IoU above 0.99 on simple shapes."""
     detector_min_score: float = 0.3
     """SSD detections below this score are not used as box prompts."""
-    grid_points: int = 6
+    grid_points: int = 4
     """Point prompts on a grid_points x grid_points grid (0: boxes only) find what the detector does not; a point
-    inside an already accepted mask is skipped."""
+    inside an already accepted mask is skipped. Each costs a mask decoding (about 0.1 s at encoder_size 512)."""
     min_predicted_iou: float = 0.8
     """A point-prompted mask is kept when MobileSAM's own IoU estimate reaches this ..."""
     min_stability: float = 0.85
@@ -511,7 +511,7 @@ class PackagedProposerConfig:
     """Masks larger than this share of the image are dropped (a whole-view mask says nothing)."""
     duplicate_iou: float = 0.7
     """A mask overlapping an already kept (higher-scored) one by this IoU is a duplicate."""
-    max_masks: int = 16
+    max_masks: int = 12
     """At most this many masks per frame (by score)."""
     detector_weight: float = 0.5
     """Share of a box-prompted mask's label distribution that comes from its detection (the rest from the classifier)."""
@@ -1160,6 +1160,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         "tsdf.voxel_size": 0.05,
         "tsdf.block_count": 4000,
         "metrics.n_samples": 20_000,
+        # a 64 x 40 frame needs no 512 px MobileSAM input: a quarter of the encoder's cost, box prompts only
+        "segment.packaged.encoder_size": 256,
+        "segment.packaged.grid_points": 0,
     },
     "default": {},
     "paper": {

@@ -575,3 +575,46 @@ def error_statistics(errors: pd.DataFrame, columns: Iterable[str] = ("error_m",)
     table = pd.DataFrame.from_dict(rows, orient="index")
     table["count"] = table["count"].astype(int)
     return table
+
+
+# -- open-vocabulary query ------------------------------------------------------------------------------
+
+
+def query_instances(run: Run, text: str, top: int = 10, iteration: int | None = None) -> pd.DataFrame:
+    """The run's 3D instances ranked by the cosine between their fused feature and the text's embedding.
+
+    Reads `segment_instances` of the last iteration that has it (or `iteration`); the features live in the
+    vocabulary's embedding space, so the query is embedded with the same offline text model (MiniLM).
+    Columns: rank, similarity, instance_id, label, objectness, point_count, cx, cy, cz (metres).
+    """
+    import numpy as np
+
+    from scanfleet.errors import InputError
+    from scanfleet.stages.vocabulary import DEFAULT_TEXT_MODEL, embed_texts
+
+    if not text or not text.strip():
+        raise InputError("the query is empty; pass a phrase such as --query 'office chair'")
+    candidates = [iteration] if iteration is not None else list(reversed(run.iterations()))
+    table = None
+    for it in candidates:
+        if "segment_instances" in run.artifact_index(it):
+            table = run.table("segment_instances", it)
+            break
+    if table is None:
+        raise InputError(f"run {run.store.run_id} has no segment_instances (no segmentation ran); nothing to query")
+    meta = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items()}
+    model = meta.get("vocabulary", "")
+    if not model.startswith(DEFAULT_TEXT_MODEL):
+        raise InputError(f"the run's instance features are in the space of {model!r}, not the text model "
+                         f"{DEFAULT_TEXT_MODEL}; a text query needs that model's text tower")
+    cols = ["instance_id", "label", "objectness", "point_count", "cx", "cy", "cz"]
+    frame = table.select(cols).to_pandas()
+    if table.num_rows == 0:
+        return frame.assign(rank=[], similarity=[])[["rank", "similarity"] + cols]
+    features = np.asarray(table.column("feature").to_pylist(), np.float32)
+    query = embed_texts([text.strip()])[0]
+    norms = np.maximum(np.linalg.norm(features, axis=1), 1e-12)
+    frame["similarity"] = features @ query / norms
+    frame = frame.sort_values(["similarity", "instance_id"], ascending=[False, True]).head(top).reset_index(drop=True)
+    frame.insert(0, "rank", np.arange(1, len(frame) + 1))
+    return frame[["rank", "similarity"] + cols]

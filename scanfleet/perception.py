@@ -8,7 +8,7 @@ may grow and change between iterations.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -17,8 +17,8 @@ import pyarrow as pa
 from scanfleet.schema import make_table
 from scanfleet.stages import proposals as proposals_module
 from scanfleet.stages import segment as segment_module
-from scanfleet.stages.proposals import categories_from_instances_table, make_proposer, propose_frames
-from scanfleet.stages.segment import SegmentState, segment
+from scanfleet.stages.proposals import categories_from_instances_table, make_proposer, packaged_model_modules, resolve_proposer
+from scanfleet.stages.segment import SegmentState, segment_frames
 from scanfleet.store import StageOutputs, code_version, run_stage
 
 log = logging.getLogger(__name__)
@@ -32,12 +32,22 @@ class SemanticState:
     key: str = ""
     vocab: Any = None
     proposer: Any = None
+    proposer_name: str = ""
+
+
+def _scene_categories(ctx) -> dict:
+    return categories_from_instances_table(ctx.scene.instances_table()) if ctx.scene is not None else {}
+
+
+def _proposer_name(ctx) -> str:
+    replay = ctx.config.capture.source == "replay"
+    return resolve_proposer(ctx.config.segment, bool(_scene_categories(ctx)) and not replay, replay)
 
 
 def segmentation_available(ctx) -> bool:
-    """The simulated detector needs the scene's instance ids; a real recording needs the clip backend's weights."""
-    cfg = ctx.config.segment
-    return cfg.proposer == "clip" or (ctx.scene is not None and ctx.config.capture.source != "replay")
+    """The simulated detector needs the scene's instance ids (not on replays); the image proposers need an RGB frame only."""
+    name = _proposer_name(ctx)
+    return name != "sim" or (ctx.scene is not None and ctx.config.capture.source != "replay")
 
 
 def voxel_centres(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -58,8 +68,9 @@ def _ensure_semantics(ctx, sem: SemanticState) -> None:
         from scanfleet.stages.vocabulary import load_vocabulary
 
         sem.vocab = load_vocabulary()
-        category_of = categories_from_instances_table(ctx.scene.instances_table()) if ctx.scene is not None else None
-        sem.proposer = make_proposer(ctx.config.segment, sem.vocab, category_of)
+        sem.proposer_name = _proposer_name(ctx)
+        cfg = replace(ctx.config.segment, proposer=sem.proposer_name)
+        sem.proposer = make_proposer(cfg, sem.vocab, _scene_categories(ctx) if sem.proposer_name == "sim" else None)
 
 
 def segment_stage(ctx, iteration: int, ingested: StageOutputs, fused: StageOutputs, maps, sem: SemanticState,
@@ -80,7 +91,8 @@ def segment_stage(ctx, iteration: int, ingested: StageOutputs, fused: StageOutpu
         if sem.key != previous_key:
             if previous_key and iteration > 0:
                 prev = ctx.store.outputs(iteration - 1, "segment")
-                sem.state = SegmentState.from_tables(prev.table("segment_state_instances"), prev.table("segment_instance_voxels"))
+                sem.state = SegmentState.from_tables(prev.table("segment_state_instances"), prev.table("segment_instance_voxels"),
+                                                     prev.table("segment_keyframes") if "segment_keyframes" in prev.hashes else None)
             else:
                 sem.state = None
         if gaussians is not None:
@@ -90,15 +102,14 @@ def segment_stage(ctx, iteration: int, ingested: StageOutputs, fused: StageOutpu
             ensure_maps(ctx, maps, iteration, fused.key)
             surface, source = tsdf_surface_points(maps, cfg.voxel_size), "tsdf"
         frames = ingested.value if ingested.value is not None else table_to_frames(ingested.table("frames"))
-        proposals = propose_frames(sem.proposer, frames)
-        sem.state, tables = segment(sem.state, surface, frames, proposals, sem.vocab, cfg, iteration)
+        sem.state, tables = segment_frames(sem.state, surface, frames, sem.proposer, sem.vocab, cfg, iteration, sem.proposer_name)
         tables["surface_points"] = make_table("surface_points", {"x": surface[:, 0], "y": surface[:, 1], "z": surface[:, 2]},
                                               {"source": source, "voxel_size": repr(cfg.voxel_size)})
         return tables, None
 
     out = _timed(ctx, iteration, "segment", lambda: run_stage(
         ctx.store, iteration, "segment", ctx.config.section_json("segment"),
-        code_version(segment_module, proposals_module, tsdf_surface_points), inputs, compute))
+        code_version(segment_module, proposals_module, tsdf_surface_points, *packaged_model_modules()), inputs, compute))
     if not out.cache_hit:
         sem.key = out.key
     return out

@@ -322,7 +322,8 @@ def run_reconstruction(config: RunConfig, out_dir: str | Path = "runs", run_id: 
     semantics = SemanticState()
     segmenting = segmentation_available(ctx)
     if not segmenting:
-        log.info("no segmentation: the simulated detector needs a scene and segment.proposer='clip' needs weights")
+        log.info("no segmentation: the simulated detector needs a scene's instance labels (segment.proposer='packaged' "
+                 "segments RGB frames)")
     previous_segment_key = ""
     gaussians_on = config.gaussians.enabled
     gaussian_state = GaussianState()

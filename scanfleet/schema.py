@@ -321,6 +321,35 @@ SEGMENT_STATE_INSTANCES = _schema(
     "segmentation state: one row per instance (restores SegmentState with segment_instance_voxels)",
 )
 
+SEGMENT_KEYFRAMES = _schema(
+    [
+        _f("robot", pa.int32()),
+        _f("frame_index", pa.int32()),
+        _f("time_ns", pa.int64(), "ns"),
+        _f("x", pa.float64(), "m", "world", "camera position"),
+        _f("y", pa.float64(), "m", "world"),
+        _f("z", pa.float64(), "m", "world"),
+        _f("dx", pa.float64(), "", "world", "unit viewing direction (camera +z)"),
+        _f("dy", pa.float64(), "", "world"),
+        _f("dz", pa.float64(), "", "world"),
+    ],
+    "segmentation state: every frame segmented so far (keyframes; a later frame near one of them in position and "
+    "viewing direction adds no view and is skipped)",
+)
+
+SEGMENT_REPORT = _schema(
+    [
+        _f("iteration", pa.int32()),
+        _f("proposer", pa.string(), doc="the proposer that ran ('sim', 'packaged', 'clip')"),
+        _f("frames", pa.int32(), doc="frames the iteration brought"),
+        _f("keyframes", pa.int32(), doc="frames segmented (the others added no view)"),
+        _f("proposals", pa.int32(), doc="2D proposals of the keyframes"),
+        _f("propose_s", pa.float64(), "s", doc="wall time of the proposer over the keyframes (differs between runs)"),
+        _f("seconds_per_keyframe", pa.float64(), "s", doc="propose_s / keyframes (0 without keyframes)"),
+    ],
+    "what the segment stage did in one iteration: frames, keyframes segmented, proposer time",
+)
+
 SURFACE_POINTS = _schema(
     [
         _f("x", pa.float32(), "m", "world"),
@@ -471,6 +500,8 @@ ARTIFACTS: dict[str, pa.Schema] = {
     "segment_rec_instances": SEGMENT_REC_INSTANCES,
     "segment_instance_voxels": SEGMENT_INSTANCE_VOXELS,
     "segment_state_instances": SEGMENT_STATE_INSTANCES,
+    "segment_keyframes": SEGMENT_KEYFRAMES,
+    "segment_report": SEGMENT_REPORT,
     "surface_points": SURFACE_POINTS,
     "gaussians": GAUSSIANS,
     "occupied_voxels": OCCUPIED_VOXELS,

@@ -668,6 +668,13 @@ class PackagedProposer:
         return out
 
 
+def packaged_model_modules() -> list:
+    """The modules whose source (and so whose cache keys) the packaged proposer depends on."""
+    from scanfleet.models import classifier, detector, label_map, mobile_sam, packages
+
+    return [classifier, detector, label_map, mobile_sam, packages]
+
+
 def resolve_proposer(cfg: SegmentConfig, has_scene_labels: bool, replay: bool) -> str:
     """The proposer 'auto' stands for: 'sim' on a scene with instance labels, 'packaged' on replays and unlabelled meshes."""
     if cfg.proposer != "auto":

@@ -195,11 +195,18 @@ class SegmentState:
     next_id: int = 1
     frames_seen: int = 0
     feature_dim: int = 0
+    keyframes: np.ndarray = field(default_factory=lambda: np.zeros((0, 9)))
+    """(N, 9) float64 per segmented frame: robot, frame_index, time_ns, camera position (3), viewing direction (3)."""
 
     def copy(self) -> "SegmentState":
         """A deep copy (segment() never changes the state it is given)."""
         return SegmentState(self.voxel_size, {k: v.copy() for k, v in self.instances.items()}, self.next_id,
-                            self.frames_seen, self.feature_dim)
+                            self.frames_seen, self.feature_dim, self.keyframes.copy())
+
+    def add_keyframe(self, frame: Frame) -> None:
+        """Record a frame as segmented (its camera position and viewing direction)."""
+        row = np.concatenate([[frame.robot, frame.frame_index, frame.time_ns], frame.pose[:3, 3], frame.pose[:3, 2]])
+        self.keyframes = np.vstack([self.keyframes, row[None].astype(np.float64)])
 
     def new_instance(self, keys: np.ndarray, feature: np.ndarray, weight: float) -> Instance3D:
         """Start an instance from a projected region."""
@@ -228,11 +235,15 @@ class SegmentState:
             "ix": coords[:, 0], "iy": coords[:, 1], "iz": coords[:, 2],
             "votes": np.concatenate([self.instances[i].votes for i in ids]) if ids else np.zeros(0, np.float32),
         }, meta)
-        return {"segment_state_instances": state, "segment_instance_voxels": voxels}
+        k = self.keyframes
+        keyframes = make_table("segment_keyframes", {
+            "robot": k[:, 0].astype(np.int32), "frame_index": k[:, 1].astype(np.int32), "time_ns": k[:, 2].astype(np.int64),
+            "x": k[:, 3], "y": k[:, 4], "z": k[:, 5], "dx": k[:, 6], "dy": k[:, 7], "dz": k[:, 8]}, meta)
+        return {"segment_state_instances": state, "segment_instance_voxels": voxels, "segment_keyframes": keyframes}
 
     @staticmethod
-    def from_tables(state: pa.Table, voxels: pa.Table) -> "SegmentState":
-        """Rebuild a state from its `to_tables` pair."""
+    def from_tables(state: pa.Table, voxels: pa.Table, keyframes: pa.Table | None = None) -> "SegmentState":
+        """Rebuild a state from its `to_tables` tables (a state stored before keyframes existed has none)."""
         meta = {k.decode(): v.decode() for k, v in (state.schema.metadata or {}).items()}
         try:
             out = SegmentState(float(meta["voxel_size"]), {}, int(meta["next_id"]), int(meta["frames_seen"]), int(meta["feature_dim"]))
@@ -248,6 +259,9 @@ class SegmentState:
             order = np.argsort(keys[sel])
             out.instances[iid] = Instance3D(int(iid), keys[sel][order], votes[sel][order], np.asarray(d["feature_sum"][i], np.float64),
                                             float(d["evidence"][i]), int(d["detections"][i]))
+        if keyframes is not None and keyframes.num_rows:
+            out.keyframes = np.stack([keyframes.column(c).to_numpy().astype(np.float64) for c in
+                                      ("robot", "frame_index", "time_ns", "x", "y", "z", "dx", "dy", "dz")], axis=1)
         return out
 
 
@@ -268,6 +282,19 @@ def objectness(features: np.ndarray, vocab: Vocabulary, scale: float = 50.0) -> 
     p = vocabulary_probabilities(features, vocab.features, scale)
     rows = p.argmax(axis=1)
     return rows, p[np.arange(len(p)), rows]
+
+
+def objectness_control(c1: np.ndarray, control: str, seed: int = 0, iteration: int = 0) -> np.ndarray:
+    """(n,) observed C^1 -> the values O_rec reads: as observed, permuted among the instances ('shuffled'), or U(0, 1) ('uniform')."""
+    c = np.asarray(c1, np.float64)
+    if control == "observed" or len(c) == 0:
+        return c
+    rng = np.random.default_rng([int(seed), int(iteration), 0x0B1EC7])
+    if control == "shuffled":
+        return rng.permutation(c)
+    if control == "uniform":
+        return rng.uniform(0.0, 1.0, size=len(c))
+    raise InputError(f"objectness control must be 'observed', 'shuffled' or 'uniform', not {control!r}")
 
 
 def reconstruction_mask(objectness_values: np.ndarray, c_min: float, c_max: float) -> np.ndarray:
@@ -362,14 +389,16 @@ class _FrameReport:
 
 def segment(state: SegmentState | None, surface_points: np.ndarray, frames: Sequence[Frame],
             proposals: Sequence[Sequence[Proposal]], vocab: Vocabulary, cfg: SegmentConfig | None = None,
-            iteration: int = 0) -> tuple[SegmentState, dict[str, pa.Table]]:
+            iteration: int = 0, proposer: str = "sim") -> tuple[SegmentState, dict[str, pa.Table]]:
     """Fuse the frames' proposals onto the surface points S (M, 3) metres; returns the new state and the artifact tables.
 
     Tables: segment_instances, segment_instance_points, segment_rec_instances, plus the state's
-    segment_state_instances and segment_instance_voxels. The given state is not changed.
+    segment_state_instances, segment_instance_voxels and segment_keyframes. The given state is not changed.
+    `proposer` (the resolved name) picks the feature-similarity thresholds (SegmentConfig.similarity_thresholds).
     """
     cfg = cfg or SegmentConfig()
     cfg.validate()
+    match_similarity, merge_similarity = cfg.similarity_thresholds(proposer)
     if len(frames) != len(proposals):
         raise InputError(f"segment got {len(frames)} frames but {len(proposals)} proposal lists; give one list per frame")
     if state is None:
@@ -395,10 +424,12 @@ def segment(state: SegmentState | None, surface_points: np.ndarray, frames: Sequ
     else:
         surface = _Surface(points[finite], point_keys[finite], cfg)
         for frame, props in zip(frames, proposals):
-            report = _fuse_frame(state, surface, frame, props, vocab.dim, cfg)
+            report = _fuse_frame(state, surface, frame, props, vocab.dim, cfg, match_similarity, merge_similarity)
             for name in ("proposals", "no_depth", "matched", "created"):
                 setattr(total, name, getattr(total, name) + getattr(report, name))
             state.frames_seen += 1
+    for frame in frames:
+        state.add_keyframe(frame)
     if total.proposals and total.no_depth == total.proposals:
         log.warning("segment: none of the %d proposals of %d frames had valid depth on the surface points; nothing fused "
                     "(check that the frames' depth is in metres and that S covers what they see)", total.proposals, len(frames))
@@ -413,8 +444,62 @@ def segment(state: SegmentState | None, surface_points: np.ndarray, frames: Sequ
     return state, tables
 
 
+def keyframe_policy(cfg: SegmentConfig, proposer: str) -> str:
+    """'all' or 'motion': the configured policy, 'auto' resolved ('all' for the sim detector, else 'motion')."""
+    if cfg.keyframes != "auto":
+        return cfg.keyframes
+    return "all" if proposer == "sim" else "motion"
+
+
+def select_keyframes(state: SegmentState | None, frames: Sequence[Frame], cfg: SegmentConfig, proposer: str = "sim") -> list[int]:
+    """Indices of the frames that add view: not within keyframe_translation (m) AND keyframe_rotation_deg of the
+    viewing direction of any earlier keyframe (the state's, then those picked here, in frame order)."""
+    if keyframe_policy(cfg, proposer) == "all":
+        return list(range(len(frames)))
+    views = state.keyframes[:, 3:9] if state is not None and len(state.keyframes) else np.zeros((0, 6))
+    cos_limit = np.cos(np.radians(cfg.keyframe_rotation_deg))
+    picked = []
+    for i, f in enumerate(frames):
+        pos, direction = f.pose[:3, 3], f.pose[:3, 2]
+        if len(views):
+            near = np.linalg.norm(views[:, :3] - pos, axis=1) < cfg.keyframe_translation
+            aligned = views[:, 3:] @ direction > cos_limit
+            if np.any(near & aligned):
+                continue
+        picked.append(i)
+        views = np.vstack([views, np.concatenate([pos, direction])[None]])
+    return picked
+
+
+def segment_frames(state: SegmentState | None, surface_points: np.ndarray, frames: Sequence[Frame], proposer,
+                   vocab: Vocabulary, cfg: SegmentConfig | None = None, iteration: int = 0,
+                   proposer_name: str = "sim") -> tuple[SegmentState, dict[str, pa.Table]]:
+    """Keyframes of the frames -> proposals -> `segment`; adds the 'segment_report' table (frames, keyframes, s/keyframe)."""
+    import time
+
+    from tqdm import tqdm
+
+    cfg = cfg or SegmentConfig()
+    picked = select_keyframes(state, frames, cfg, proposer_name)
+    keyframes = [frames[i] for i in picked]
+    start = time.perf_counter()
+    slow = proposer_name != "sim" and len(keyframes) > 1
+    proposals = [proposer.propose(f) for f in tqdm(keyframes, desc=f"segment ({proposer_name})", unit="keyframe",
+                                                  disable=not slow, leave=False)]
+    seconds = time.perf_counter() - start
+    n_props = sum(len(p) for p in proposals)
+    per = seconds / len(keyframes) if keyframes else 0.0
+    log.info("segment: %d of %d frames are keyframes (%s), %d proposals, %.2f s per keyframe",
+             len(keyframes), len(frames), keyframe_policy(cfg, proposer_name), n_props, per)
+    state, tables = segment(state, surface_points, keyframes, proposals, vocab, cfg, iteration, proposer_name)
+    tables["segment_report"] = make_table("segment_report", {
+        "iteration": [iteration], "proposer": [proposer_name], "frames": [len(frames)], "keyframes": [len(keyframes)],
+        "proposals": [n_props], "propose_s": [seconds], "seconds_per_keyframe": [per]})
+    return state, tables
+
+
 def _fuse_frame(state: SegmentState, surface: "_Surface", frame: Frame, props: Sequence[Proposal], dim: int,
-                cfg: SegmentConfig) -> _FrameReport:
+                cfg: SegmentConfig, match_similarity: float, merge_similarity: float) -> _FrameReport:
     report = _FrameReport(proposals=len(props))
     name = f"frame {frame.frame_index} of robot {frame.robot}"
     if not props:
@@ -447,7 +532,7 @@ def _fuse_frame(state: SegmentState, surface: "_Surface", frame: Frame, props: S
             continue
         feature = np.asarray(p.feature, np.float32)
         weight = float(np.count_nonzero(p.mask.ravel() & valid_depth)) * float(p.score)
-        matches = _matching_instances(state, region, feature, cfg.match_overlap, cfg.match_similarity)
+        matches = _matching_instances(state, region, feature, cfg.match_overlap, match_similarity)
         if not matches:
             inst = state.new_instance(region, feature, weight)
             report.created += 1
@@ -460,7 +545,7 @@ def _fuse_frame(state: SegmentState, surface: "_Surface", frame: Frame, props: S
     if report.no_depth:
         log.debug("%s: %d of %d proposals had no valid depth on the surface points; skipped", name, report.no_depth, len(props))
     if touched:
-        merge_instances(state, cfg.merge_overlap, cfg.merge_similarity, touched)
+        merge_instances(state, cfg.merge_overlap, merge_similarity, touched)
     return report
 
 
@@ -593,6 +678,8 @@ def segment_tables(state: SegmentState, points: np.ndarray, point_keys: np.ndarr
     top = np.argsort(-probs, axis=1)[:, :k]
     rows = top[:, 0] if n else np.zeros(0, int)
     c1 = probs[np.arange(n), rows] if n else np.zeros(0)
+    c1 = objectness_control(c1, cfg.objectness_control, cfg.control_seed, iteration)
+    meta["objectness_control"] = cfg.objectness_control
     centroid, size = _owned_boxes(points, owners, ids)
     instances = make_table("segment_instances", {
         "iteration": np.full(n, iteration, np.int32),
