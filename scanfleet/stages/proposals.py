@@ -5,6 +5,11 @@ the same space as the `Vocabulary` used to label the 3D instances, and a score i
 
 `sim` - the simulated open-vocabulary detector (works from the renderer's instance ids)
 --------------------------------------------------------------------------------------------
+What it is given: the ground truth, i.e. each pixel's instance id and each instance's category. What it
+fakes: the misses, the masks' imperfections and the features' confusion, by the model below; its
+objectness is calibrated to visibility, so on built-in scenes the paper's premise (objectness tracks how
+completely an object is seen) holds by construction. The `packaged` proposer below tests it.
+
 For every instance id in `frame.instance` (0 = none) with a known category:
 
 1. Detection. The instance is missed when its visible pixel count is below

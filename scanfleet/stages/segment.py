@@ -17,7 +17,15 @@ Instances own voxels, not point indices, so S may grow or be rebuilt between ite
 iteration's surface points are assigned to the instance with the most votes in their voxel.
 
 Objectness follows the paper: C_i = softmax(softmax_scale * cos(f_i, F_vocab)), label = arg max,
-objectness C^1_i = max; the reconstruction instances O_rec have c_min <= C^1_i <= c_max.
+objectness C^1_i = max; the reconstruction instances O_rec have c_min <= C^1_i <= c_max. A control
+(`objectness_control`) can replace C^1 by values cut from the observations: the iteration's values
+permuted among the instances ('shuffled') or drawn from U(0, 1) ('uniform'); labels stay as seen.
+
+Keyframes (`segment_frames`): with the 'motion' policy (the default for the image proposers, whose
+cost is seconds per frame) a frame is segmented only when its camera is at least
+`keyframe_translation` from every earlier keyframe's or looks at least `keyframe_rotation_deg` away
+from it; the keyframes are part of the state, so a resumed run skips the same frames. The stage's
+`segment_report` says how many frames it segmented and the proposer's seconds per keyframe.
 """
 
 from __future__ import annotations
