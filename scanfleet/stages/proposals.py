@@ -60,9 +60,11 @@ box-prompted mask mixes its detection (probability = the score on the detection'
 the classifier's at `detector_weight`. The result is a distribution q over the K labels with mass
 m = sum(q) <= 1; masks with m < `min_label_mass` are not proposed.
 
-Feature: f = normalise(q @ F_vocab + (1 - m) u), with u the unit mean of the vocabulary features: the
-label's text embedding when the models agree on one label, a mixture when they hesitate, pulled
-towards no label in particular by the mass they put outside the vocabulary. The segment stage fuses
+Feature: f = normalise(q @ F_vocab + (1 - m) u), with u the unit vector at the same cosine to every
+vocabulary label (its softmax is flat: "none of these"): the label's text embedding when the models
+agree on one label, a mixture when they hesitate, pulled towards no label in particular by the mass
+they put outside the vocabulary. (The vocabulary's mean would not do: its nearest label, 'shelf',
+gets C^1 = 0.6 from it, so unknown masks would land in O_rec.) The segment stage fuses
 these features over views and computes C_i = softmax(50 cos(f_i, F_vocab)) exactly as on CLIP
 features, so objectness is whatever the models' confidence makes of it: nothing is calibrated to
 visibility. Score = MobileSAM's predicted IoU of the mask.
@@ -518,6 +520,16 @@ class LabelledMask:
     coco_id: int = 0
 
 
+def equal_similarity_direction(features: np.ndarray) -> np.ndarray:
+    """(D,) unit vector with the same cosine to every row of the (K, D) unit features (the least-norm solution):
+    the embedding of "none of these labels", whose softmax over the vocabulary is flat."""
+    F = np.asarray(features, np.float64)
+    weights = np.linalg.lstsq(F @ F.T, np.ones(len(F)), rcond=None)[0]
+    u = weights @ F
+    norm = np.linalg.norm(u)
+    return (u / norm if norm > 1e-9 else normalize_rows(F.mean(axis=0)[None])[0].astype(np.float64)).astype(np.float32)
+
+
 class PackagedProposer:
     """MobileSAM masks labelled by the packaged COCO detector and ImageNet classifier (model in the module docstring)."""
 
@@ -530,7 +542,7 @@ class PackagedProposer:
         table = label_map()
         self._coco = table.projection("coco", 91, vocab.labels)
         self._imagenet = table.projection("imagenet", 1000, vocab.labels)
-        self._generic = normalize_rows(vocab.features.astype(np.float64).mean(axis=0)[None])[0]
+        self._generic = equal_similarity_direction(vocab.features)
         self._predictor = None
         self.masks_dropped_unlabelled = 0
 
