@@ -42,3 +42,15 @@ def test_a_replayed_bag_gets_instances_and_reconstruction_tasks(tmp_path):
              if out.marker(it, "generate_tasks") is not None]
     n_rec_tasks = sum(pc.sum(pc.equal(t.column("kind"), "reconstruction")).as_py() or 0 for t in tasks)
     assert rec.num_rows > 0 and n_rec_tasks > 0, (rec.num_rows, n_rec_tasks)
+
+    # the open-vocabulary query ranks the replay's instances by text similarity, best first
+    from typer.testing import CliRunner
+
+    from scanfleet.cli import app
+    from scanfleet.inspect import Run, query_instances
+
+    ranked = query_instances(Run(replayed.run_dir.parent, replayed.run_id), "wall", top=5)
+    assert 0 < len(ranked) <= 5 and list(ranked["rank"]) == list(range(1, len(ranked) + 1))
+    assert ranked["similarity"].is_monotonic_decreasing
+    result = CliRunner().invoke(app, ["inspect", replayed.run_id, "--out", str(replayed.run_dir.parent), "--query", "wall", "--top", "3"])
+    assert result.exit_code == 0 and "ranked by similarity to 'wall'" in result.output, result.output

@@ -114,6 +114,8 @@ def test_objectness_of_a_packaged_feature_follows_the_models_confidence(vocab):
     split = np.zeros(len(vocab))
     split[chair], split[vocab.index("table")] = 0.5, 0.45
     assert objectness(proposer.feature(split)[None], vocab)[1][0] < c1[0]  # hesitation lowers it too
+    nothing = objectness(proposer.feature(np.zeros(len(vocab)))[None], vocab)[1][0]
+    assert nothing == pytest.approx(1.0 / len(vocab), rel=0.05)  # nothing known: a flat softmax, below C_min
 
 
 def room_frame(width=64, height=40, yaw=0.0, pitch=-0.3):
