@@ -574,6 +574,10 @@ class SegmentConfig:
     """m: a keyframe's camera is at least this far from every earlier keyframe's ..."""
     keyframe_rotation_deg: float = 30.0
     """... or looks at least this many degrees away from it (the viewing directions' angle)."""
+    max_keyframes: int = 4
+    """'motion': at most this many keyframes per iteration (0: no cap), spread evenly over the frames that add view,
+    so the segment stage's cost per iteration is bounded whatever the robots' speed (the others stay unsegmented
+    and a later iteration's frames may cover them)."""
     objectness_control: str = "observed"
     """'observed' (the paper's C^1 from what was seen); controls that cut C^1 from the observations while keeping
     the labels: 'shuffled' permutes the iteration's C^1 values among the instances (same distribution, so O_rec keeps
@@ -637,6 +641,7 @@ class SegmentConfig:
     def validate(self) -> None:
         _require(self.proposer in PROPOSERS, f"segment.proposer must be one of {', '.join(PROPOSERS)}, not {self.proposer!r}")
         _require(self.keyframes in KEYFRAME_POLICIES, f"segment.keyframes must be one of {', '.join(KEYFRAME_POLICIES)}, not {self.keyframes!r}")
+        _require(self.max_keyframes >= 0, "segment.max_keyframes must be non-negative (0: no cap)")
         _require(self.keyframe_translation >= 0 and 0 <= self.keyframe_rotation_deg <= 180,
                  "segment.keyframe_translation must be >= 0 and keyframe_rotation_deg in [0, 180]")
         _require(self.objectness_control in OBJECTNESS_CONTROLS,

@@ -461,7 +461,8 @@ def keyframe_policy(cfg: SegmentConfig, proposer: str) -> str:
 
 def select_keyframes(state: SegmentState | None, frames: Sequence[Frame], cfg: SegmentConfig, proposer: str = "sim") -> list[int]:
     """Indices of the frames that add view: not within keyframe_translation (m) AND keyframe_rotation_deg of the
-    viewing direction of any earlier keyframe (the state's, then those picked here, in frame order)."""
+    viewing direction of any earlier keyframe (the state's, then those picked here, in frame order); at most
+    max_keyframes of them (evenly spread) when that is set."""
     if keyframe_policy(cfg, proposer) == "all":
         return list(range(len(frames)))
     views = state.keyframes[:, 3:9] if state is not None and len(state.keyframes) else np.zeros((0, 6))
@@ -476,6 +477,8 @@ def select_keyframes(state: SegmentState | None, frames: Sequence[Frame], cfg: S
                 continue
         picked.append(i)
         views = np.vstack([views, np.concatenate([pos, direction])[None]])
+    if cfg.max_keyframes and len(picked) > cfg.max_keyframes:
+        picked = [picked[int(k)] for k in np.unique(np.round(np.linspace(0, len(picked) - 1, cfg.max_keyframes)))]
     return picked
 
 

@@ -189,6 +189,8 @@ def test_keyframes_skip_frames_that_add_no_view_and_persist_in_the_state():
     assert select_keyframes(None, frames, auto, "sim") == [0, 1, 2, 3]  # 'auto' segments every frame for the sim detector
     assert select_keyframes(None, frames, auto, "packaged") == [0, 2, 3]
     assert select_keyframes(None, frames, SegmentConfig(keyframes="all"), "packaged") == [0, 1, 2, 3]
+    capped = SegmentConfig(keyframes="motion", max_keyframes=2)
+    assert select_keyframes(None, frames, capped, "packaged") == [0, 3]  # spread over the three that add view
     state = SegmentState(0.05)
     for i in (0, 2, 3):
         state.add_keyframe(frames[i])
