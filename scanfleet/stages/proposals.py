@@ -618,18 +618,19 @@ class PackagedProposer:
                 break
         if not kept:
             return []
-        probs = classify([masked_crop(rgb, stack[i], cfg.crop_padding) for i in kept])
+        structure = {i: self._structure_label(frame, stack[i]) if cfg.structure_from_geometry else None for i in kept}
+        objects = [i for i in kept if structure[i] is None]  # the classifier's time goes to the masks a plane does not explain
+        probs = dict(zip(objects, classify([masked_crop(rgb, stack[i], cfg.crop_padding) for i in objects]))) if objects else {}
         out = []
-        for j, i in enumerate(kept):
-            q = probs[j].astype(np.float64) @ self._imagenet
-            if sources[i] == "box":
-                det = self._coco[coco[i]] * det_score[i]
-                q = cfg.detector_weight * det + (1.0 - cfg.detector_weight) * q
-            if cfg.structure_from_geometry:
-                structure = self._structure_label(frame, stack[i])
-                if structure is not None:
-                    q = np.zeros_like(q)
-                    q[structure] = cfg.structure_confidence
+        for i in kept:
+            q = np.zeros(len(self.vocab))
+            if structure[i] is not None:
+                q[structure[i]] = cfg.structure_confidence
+            else:
+                q = probs[i].astype(np.float64) @ self._imagenet
+                if sources[i] == "box":
+                    det = self._coco[coco[i]] * det_score[i]
+                    q = cfg.detector_weight * det + (1.0 - cfg.detector_weight) * q
             out.append(LabelledMask(stack[i], q, scores[i], sources[i], coco[i]))
         return out
 
