@@ -6,10 +6,11 @@ import importlib.util
 import pyarrow.compute as pc
 import pytest
 
-from scanfleet.config import apply_overrides, build_config
+from scanfleet.config import apply_overrides
+from scanfleet.configure import build_config
 from scanfleet.datasets.bag_writer import write_bag
 from scanfleet.frames import table_to_frames
-from scanfleet.pipeline import run_reconstruction
+from scanfleet.run.pipeline import run_reconstruction
 from scanfleet.store import RunStore
 
 pytestmark = pytest.mark.skipif(
