@@ -640,12 +640,6 @@ class SegmentConfig:
     packaged: PackagedProposerConfig = field(default_factory=PackagedProposerConfig)
     """The packaged-model proposer."""
 
-    def similarity_thresholds(self, proposer: str) -> tuple[float, float]:
-        """(match, merge) feature cosines for the resolved proposer ('packaged' has its own)."""
-        if proposer == "packaged":
-            return self.packaged.match_similarity, self.packaged.merge_similarity
-        return self.match_similarity, self.merge_similarity
-
     def validate(self) -> None:
         _require(self.proposer in PROPOSERS, f"segment.proposer must be one of {', '.join(PROPOSERS)}, not {self.proposer!r}")
         _require(self.keyframes in KEYFRAME_POLICIES, f"segment.keyframes must be one of {', '.join(KEYFRAME_POLICIES)}, not {self.keyframes!r}")

@@ -16,7 +16,7 @@ LAYERS = {
     "core": ("scanfleet", "scanfleet.errors", "scanfleet.geometry", "scanfleet.config", "scanfleet.configure",
              "scanfleet.variants", "scanfleet.schema", "scanfleet.frames", "scanfleet.limits"),
     "store": ("scanfleet.store",),
-    "stages": ("scanfleet.stages",),
+    "stages": ("scanfleet.stages", "scanfleet.models"),  # models: the packaged perception models the proposers run
     "sources": ("scanfleet.datasets",),
     "metrics": ("scanfleet.metrics", "scanfleet.segment_metrics", "scanfleet.plots"),
     "run": ("scanfleet.run",),

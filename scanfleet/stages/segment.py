@@ -402,11 +402,11 @@ def segment(state: SegmentState | None, surface_points: np.ndarray, frames: Sequ
 
     Tables: segment_instances, segment_instance_points, segment_rec_instances, plus the state's
     segment_state_instances, segment_instance_voxels and segment_keyframes. The given state is not changed.
-    `proposer` (the resolved name) picks the feature-similarity thresholds (SegmentConfig.similarity_thresholds).
+    `proposer` (the resolved name) picks the feature-similarity thresholds (`similarity_thresholds`).
     """
     cfg = cfg or SegmentConfig()
     cfg.validate()
-    match_similarity, merge_similarity = cfg.similarity_thresholds(proposer)
+    match_similarity, merge_similarity = similarity_thresholds(cfg, proposer)
     if len(frames) != len(proposals):
         raise InputError(f"segment got {len(frames)} frames but {len(proposals)} proposal lists; give one list per frame")
     if state is None:
@@ -450,6 +450,13 @@ def segment(state: SegmentState | None, surface_points: np.ndarray, frames: Sequ
              len(frames), total.proposals, total.matched, total.created, len(state.instances))
     tables = segment_tables(state, points, point_keys, vocab, cfg, iteration)
     return state, tables
+
+
+def similarity_thresholds(cfg: SegmentConfig, proposer: str) -> tuple[float, float]:
+    """(match, merge) feature cosines for the resolved proposer: 'packaged' has its own (its features are label mixtures)."""
+    if proposer == "packaged":
+        return cfg.packaged.match_similarity, cfg.packaged.merge_similarity
+    return cfg.match_similarity, cfg.merge_similarity
 
 
 def keyframe_policy(cfg: SegmentConfig, proposer: str) -> str:
