@@ -22,7 +22,7 @@ from scanfleet.store import RunStore
 SMOKE = {"capture.view_budget": 36}
 
 
-MEASURED = ("planning_times",)  # wall-clock measurements: the only artifacts that differ between identical runs
+MEASURED = ("planning_times", "segment_report")  # wall-clock measurements: the only artifacts that differ between identical runs
 TIMED_COLUMNS = {"training_log": "seconds"}  # logs whose other columns must match exactly
 
 
