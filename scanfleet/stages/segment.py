@@ -759,7 +759,7 @@ def point_instance_array(instance_points: pa.Table, n_points: int) -> np.ndarray
 def draw_instance_map(ax, points: np.ndarray, point_instance: np.ndarray, instances: pa.Table, z_max: float = 1.9,
                       structure_labels: Sequence[str] = ("wall", "floor", "ceiling")) -> None:
     """Top-down instance map on a matplotlib axis: points (M, 3) coloured by instance, objects labelled with objectness."""
-    import matplotlib.pyplot as plt
+    import matplotlib
 
     pts = np.asarray(points)
     inst = np.asarray(point_instance)
@@ -773,7 +773,7 @@ def draw_instance_map(ax, points: np.ndarray, point_instance: np.ndarray, instan
     objects = keep & (inst > 0) & ~is_structure
     if objects.any():
         order = np.argsort(pts[objects, 2])
-        cmap = plt.get_cmap("tab20")
+        cmap = matplotlib.colormaps["tab20"]
         colors = cmap((inst[objects][order] * 7) % 20)
         ax.scatter(pts[objects][order, 0], pts[objects][order, 1], s=1.0, c=colors, linewidths=0, rasterized=True)
     for iid, label, c1, x, y, z in zip(d["instance_id"], d["label"], d["objectness"], d["cx"], d["cy"], d["cz"]):
@@ -789,17 +789,14 @@ def draw_instance_map(ax, points: np.ndarray, point_instance: np.ndarray, instan
 def save_instance_topdown(path: str | Path, points: np.ndarray, point_instance: np.ndarray, instances: pa.Table,
                           cfg: SegmentConfig | None = None, title: str = "instances (label, objectness)") -> Path:
     """Write the top-down instance map PNG (matplotlib Agg) of surface points (M, 3) with their instance ids (M,)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot: the process's backend (a notebook's inline one) stays as it is
 
     cfg = cfg or SegmentConfig()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig, ax = plt.subplots(figsize=(8, 8), dpi=150)
+    fig = Figure(figsize=(8, 8), dpi=150)
+    ax = fig.add_subplot()
     draw_instance_map(ax, points, point_instance, instances, cfg.plot_z_max, cfg.sim.structure_labels)
     ax.set_title(title)
     fig.savefig(path, bbox_inches="tight")
-    plt.close(fig)
     return path
