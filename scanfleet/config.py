@@ -60,6 +60,8 @@ class RobotConfig:
     """Radius of the robot's footprint in metres, for collision checks."""
     v_max: float = 0.5
     """Maximum speed in m/s."""
+    a_max: float = 0.5
+    """Maximum acceleration in m/s^2 (tangential and centripetal together), for every trajectory backend."""
     yaw_rate_deg: float = 60.0
     """Maximum yaw rate in degrees per second."""
     pitch_rate_deg: float = 30.0
@@ -72,7 +74,8 @@ class RobotConfig:
     def validate(self) -> None:
         _require(self.camera_height > 0, "robot.camera_height must be positive")
         _require(self.footprint_radius > 0, "robot.footprint_radius must be positive")
-        _require(self.v_max > 0 and self.yaw_rate_deg > 0 and self.pitch_rate_deg > 0, "robot rate limits must be positive")
+        _require(self.v_max > 0 and self.a_max > 0 and self.yaw_rate_deg > 0 and self.pitch_rate_deg > 0,
+                 "robot rate limits (v_max, a_max, yaw_rate_deg, pitch_rate_deg) must be positive")
         _require(-90 <= self.pitch_min_deg <= self.pitch_max_deg <= 90, "robot pitch limits must satisfy -90 <= pitch_min_deg <= pitch_max_deg <= 90")
 
 
@@ -349,9 +352,10 @@ class PathConfig:
     """Cap on the views a robot takes in one iteration (turning in place also takes views)."""
     view_at_tasks: bool = True
     """Also take a view exactly at each task reached (the step is cut short there)."""
-    trajectory_backend: str = "polyline"
-    """How the executed path is timed and sampled: 'polyline' (smoothed grid path at v_max, rate-limited yaw/pitch) or
-    'bspline' (an optimised B-spline through the legs, see the bspline section; V6)."""
+    trajectory_backend: str = "bspline"
+    """How the executed path is timed and sampled, for every method: 'bspline' (an optimised B-spline through the legs,
+    see the bspline section, timed per segment under robot.v_max / robot.a_max) or 'polyline' (for debugging: the grid
+    path's straight segments with a trapezoidal speed profile, at rest at each vertex, under the same limits)."""
     snap_radius: float = 1.0
     """A robot or task off the traversable map is moved to the nearest traversable cell within this distance (m)."""
 
@@ -826,7 +830,7 @@ class BsplineConfig:
     v_max: float = 0.5
     """Speed limit (m/s); the robot's own v_max applies when that is lower."""
     a_max: float = 0.5
-    """Acceleration limit (m/s^2)."""
+    """Acceleration limit (m/s^2); the robot's own a_max applies when that is lower."""
     sample_spacing: float = 0.05
     """Spacing (m) of the samples of the spline where the ESDF is read (penalty and collision check)."""
     lookahead: float = 1.5
@@ -835,10 +839,11 @@ class BsplineConfig:
     """L-BFGS-B iterations per spline (on the apartment, 30 and 120 give trajectories within 1 % in length and time)."""
     max_time_scale: float = 4.0
     """Time is reallocated (the leg slowed down) up to this factor until the velocity and acceleration limits hold."""
-    retime: bool = False
-    """Re-time the fitted spline by the fastest velocity profile along it (v_max, tangential and lateral a_max)
-    instead of the uniform stretch of its knots: faster robots (apartment path 97 -> 113 m in 600 views), not yet
-    better maps on the one seed tried (recall 0.77 -> 0.74), so off by default."""
+    retime: bool = True
+    """Time the fitted spline per segment (`scanfleet.stages.trajectories.speed_profile`: v_max, a_max over tangential
+    and centripetal acceleration together, at rest where L_exec ends, each leg slow enough for the turn to its task);
+    False: the old uniform stretch of the knots (slower, and a robot that waits at a task to finish turning stops
+    there at once), kept only to reproduce older runs."""
 
     def validate(self) -> None:
         _require(0.05 <= self.knot_spacing <= 2.0, "bspline.knot_spacing must be in [0.05, 2] m")

@@ -14,9 +14,9 @@ two variants is a config field that a stage reads:
 - `cluster.method`: 'plain' (K-means + Hungarian, `scanfleet.stages.cluster`), 'improved_kmeans' (the
   paper's, per mode; `improved_kmeans.capacity_model` 'dong' is Dong et al. 2019's count-only balance),
   or a baseline's own assignment, 'acams' (modified MDMTSP) or 'ms3dsr' (TSP-greedy allocation);
-- `paths.trajectory_backend`: 'polyline' for V1-V5 and the baselines, 'bspline' for V6 (on apartment the
-  B-spline V1 covered 0.94 of the free space against 0.998 with the polyline, so the B-spline stays with the
-  full method until it is tuned).
+- `paths.trajectory_backend`: 'bspline' for every variant and both baselines (one motion model, so that Table I
+  and Table II compare planners, not motion models; issue 15). 'polyline' is a debugging backend under the same
+  v_max / a_max limits.
 
 `scanfleet.configure.build_config` applies a variant's values after the preset and before a config
 file and `--set`, so either can still change any of them. One planning iteration of any variant is
@@ -50,7 +50,7 @@ class Variant:
 # What every ablation variant shares; each variant below states only what it changes.
 _FRONTIER_SWARM = {"tasks.source": "frontiers", "tasks.use_pitch": True, "recon_tasks.source": "none", "modes.enabled": False,
                    "cluster.method": "plain", "improved_kmeans.capacity_model": "improved",
-                   "paths.trajectory_backend": "polyline"}
+                   "paths.trajectory_backend": "bspline"}
 
 VARIANTS: dict[str, Variant] = {
     "V1": Variant("V1", "FUEL swarm: exploration tasks only, camera pitch fixed at 0, all tasks in one pool, plain K-means",
@@ -63,9 +63,8 @@ VARIANTS: dict[str, Variant] = {
     "V5": Variant("V5", "V4 + mode assignment; each mode's tasks clustered with Dong et al. 2019's capacity model (count balance only)",
                   {**_FRONTIER_SWARM, "recon_tasks.source": "semantic", "modes.enabled": True, "cluster.method": "improved_kmeans",
                    "improved_kmeans.capacity_model": "dong"}),
-    "V6": Variant("V6", "the full method: V5 with the improved K-means (count and internal-distance balance) and B-spline trajectories",
-                  {**_FRONTIER_SWARM, "recon_tasks.source": "semantic", "modes.enabled": True, "cluster.method": "improved_kmeans",
-                   "paths.trajectory_backend": "bspline"}),
+    "V6": Variant("V6", "the full method: V5 with the improved K-means (count and internal-distance balance)",
+                  {**_FRONTIER_SWARM, "recon_tasks.source": "semantic", "modes.enabled": True, "cluster.method": "improved_kmeans"}),
     "ACAMS": Variant("ACAMS", "re-implementation of Guo et al. 2022: frontier exploration + incomplete-object reconstruction tasks, "
                      "explorer/reconstructor modes, modified MDMTSP by iterative insertion with TSP re-solves",
                      {**_FRONTIER_SWARM, "recon_tasks.source": "incompleteness", "cluster.method": "acams"}),

@@ -70,7 +70,8 @@ def test_a_stage_key_changes_with_each_variant_value_its_stage_reads():
     assert cluster.config_json(configs["V5"], 0.0) != cluster.config_json(configs["V6"], 0.0)  # Dong vs improved
     assert cluster.config_json(configs["V6"], 0.0) == cluster.config_json(apply_overrides(configs["V6"], {"variant": "V5"}), 0.0)
     plan = dag.stage("plan_paths")
-    assert plan.config_json(configs["V5"], 0.0) != plan.config_json(configs["V6"], 0.0)  # polyline vs bspline
+    assert plan.config_json(configs["V5"], 0.0) == plan.config_json(configs["V6"], 0.0)  # one motion model for all
+    assert plan.config_json(configs["V6"], 0.0) != plan.config_json(apply_overrides(configs["V6"], {"paths.trajectory_backend": "polyline"}), 0.0)
     assert plan.config_json(configs["V6"], 0.0) != plan.config_json(configs["V6"], 0.5)  # the floor height
 
 

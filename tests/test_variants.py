@@ -30,16 +30,16 @@ def test_the_six_variants_and_what_each_composes():
     assert column("cluster.method") == ["plain"] * 4 + ["improved_kmeans"] * 2
     assert column("improved_kmeans.capacity_model") == ["improved"] * 4 + ["dong", "improved"]  # Dong's model, stated once
     assert set(column("tasks.source")) == {"frontiers"}
-    # the B-spline goes with the full method; V1-V5 keep the smoothed grid path (measured better on apartment)
-    assert column("paths.trajectory_backend") == ["polyline"] * 5 + ["bspline"]
+    # one motion model for every method (issue 15): the variants differ in planning only
+    assert column("paths.trajectory_backend") == ["bspline"] * 6
     assert all(v.description and v.name == k for k, v in VARIANTS.items())
 
 
 def test_the_two_baselines_are_variants_of_their_own():
     assert list(VARIANTS)[6:] == list(BASELINES) == ["ACAMS", "MS3DSR"]
     keys = ("tasks.source", "recon_tasks.source", "cluster.method", "modes.enabled", "paths.trajectory_backend")
-    assert [VARIANTS["ACAMS"].values[k] for k in keys] == ["frontiers", "incompleteness", "acams", False, "polyline"]
-    assert [VARIANTS["MS3DSR"].values[k] for k in keys] == ["surface_elements", "none", "ms3dsr", False, "polyline"]
+    assert [VARIANTS["ACAMS"].values[k] for k in keys] == ["frontiers", "incompleteness", "acams", False, "bspline"]
+    assert [VARIANTS["MS3DSR"].values[k] for k in keys] == ["surface_elements", "none", "ms3dsr", False, "bspline"]
     assert all("re-implementation" in VARIANTS[n].description for n in BASELINES)
     assert get_variant("acams") is VARIANTS["ACAMS"]
 

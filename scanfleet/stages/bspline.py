@@ -45,7 +45,9 @@ from scipy.optimize import minimize
 
 from scanfleet.config import BsplineConfig, PathConfig
 from scanfleet.stages.esdf import Esdf
-from scanfleet.stages.trajectories import Leg, SampledTrajectory, polyline_backend, polyline_length
+from scanfleet.stages.trajectories import (Leg, MotionProfile, SampledTrajectory, insert_stop, leg_paths, polyline_backend,
+                                           polyline_length, polyline_profile, profile_accelerations, resample_path,
+                                           sample_motion, speed_profile)
 from scanfleet.stages.robots import RobotModel
 
 log = logging.getLogger(__name__)
@@ -118,64 +120,9 @@ def esdf_distance(esdf: Esdf, xy: np.ndarray, field_: np.ndarray | None = None) 
     return d, np.stack([ddx * inside_x, ddy * inside_y], axis=1)
 
 
-def _resample_path(points: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """Points (S, 2) at arc lengths s (S,) along a polyline (m, 2)."""
-    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    cum = np.concatenate([[0.0], np.cumsum(seg)])
-    return np.stack([np.interp(s, cum, points[:, 0]), np.interp(s, cum, points[:, 1])], axis=1)
-
-
-def _cut_path(points: np.ndarray, length: float) -> np.ndarray:
-    """The first `length` metres of a polyline (m, 2)."""
-    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    cum = np.concatenate([[0.0], np.cumsum(seg)])
-    keep = cum < length
-    end = _resample_path(points, np.array([length]))
-    return np.concatenate([points[keep], end])
-
-
 # ---------------------------------------------------------------------------------------------
 # Fitting a spline through a path
 # ---------------------------------------------------------------------------------------------
-
-@dataclass
-class MotionProfile:
-    """Motion along a path: times (S,) s from 0, positions (S, 2) m, cumulative length (S,) m, and event times (K,) s.
-
-    Event k is the moment task k of the profile is passed (the last may be the end of a truncated path).
-    """
-
-    times: np.ndarray
-    xy: np.ndarray
-    s: np.ndarray
-    event_times: np.ndarray
-    kind: str  # 'bspline', 'polyline' or 'still'
-
-    @property
-    def duration(self) -> float:
-        return float(self.times[-1])
-
-    @property
-    def length(self) -> float:
-        return float(self.s[-1])
-
-    def at(self, tau: float) -> tuple[float, float, float]:
-        """(x, y, s) at time tau (s) within the profile."""
-        tau = min(max(tau, 0.0), self.duration)
-        return (float(np.interp(tau, self.times, self.xy[:, 0])), float(np.interp(tau, self.times, self.xy[:, 1])),
-                float(np.interp(tau, self.times, self.s)))
-
-    def time_at_length(self, s: float) -> float:
-        """First time (s) at which the cumulative length reaches s (m)."""
-        idx = int(np.searchsorted(self.s, s, side="left"))
-        if idx <= 0:
-            return 0.0
-        if idx >= len(self.s):
-            return self.duration
-        s0, s1 = self.s[idx - 1], self.s[idx]
-        f = 0.0 if s1 <= s0 else (s - s0) / (s1 - s0)
-        return float(self.times[idx - 1] + f * (self.times[idx] - self.times[idx - 1]))
-
 
 @dataclass
 class SplineReport:
@@ -207,14 +154,17 @@ class BsplineReport:
 
 
 def fit_spline(points: np.ndarray, waypoint_s: np.ndarray, durations: np.ndarray, esdf: Esdf, model: RobotModel,
-               bcfg: BsplineConfig, field_: np.ndarray | None = None) -> tuple[MotionProfile | None, SplineReport]:
+               bcfg: BsplineConfig, field_: np.ndarray | None = None, turn_times: np.ndarray | None = None,
+               stop_length: float | None = None) -> tuple[MotionProfile | None, SplineReport]:
     """Rest-to-rest B-spline along a path (m, 2) m passing the waypoints at arc lengths (K,) m after durations (K,) s.
 
-    Returns its motion profile (event k at waypoint k), or None and the reason in the report (see the module docs).
+    Timed per segment (bcfg.retime): no leg k is driven in less than turn_times[k] s (the turn toward its task),
+    and the robot comes to rest at arc length stop_length (m; L_exec) when given. Returns its motion profile
+    (event k at waypoint k), or None and the reason in the report (see the module docs).
     """
     report = SplineReport(task_ids=[], kind="bspline")
     v_max = min(bcfg.v_max, model.v_max)
-    a_max = bcfg.a_max
+    a_max = min(bcfg.a_max, model.a_max)
     length = polyline_length(points)
     t_knots = np.concatenate([[0.0], np.cumsum(durations)])
     s_knots = np.concatenate([[0.0], np.asarray(waypoint_s, float)])
@@ -224,10 +174,10 @@ def fit_spline(points: np.ndarray, waypoint_s: np.ndarray, durations: np.ndarray
     h = total / n_seg
     n_ctrl = n_seg + 3
     t_ctrl = np.clip((np.arange(n_ctrl) - 1.0) * h, 0.0, total)  # Greville-like time of each control point
-    P0 = _resample_path(points, np.interp(t_ctrl, t_knots, s_knots))
+    P0 = resample_path(points, np.interp(t_ctrl, t_knots, s_knots))
     P0[:3] = points[0]
     P0[-3:] = points[-1]
-    W = _resample_path(points, s_knots[1:])
+    W = resample_path(points, s_knots[1:])
     Bw = basis_matrix(n_ctrl, t_knots[1:] / h)
     free = slice(3, n_ctrl - 3)
     n_free = n_ctrl - 6
@@ -293,44 +243,29 @@ def fit_spline(points: np.ndarray, waypoint_s: np.ndarray, durations: np.ndarray
         return None, report
     xy[0], xy[-1] = points[0], points[-1]
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
-    times, events = check * h * scale, t_knots[1:] * scale
-    if bcfg.retime:
-        new_times = retime_path(xy, s, v_max, a_max)
-        events = np.interp(np.interp(events, times, s), s, new_times)
-        report.time_scale = float(new_times[-1] / max(total, 1e-9))
-        times = new_times
-    return MotionProfile(times, xy, s, events, "bspline"), report
-
-
-def retime_path(xy: np.ndarray, s: np.ndarray, v_max: float, a_max: float, window: float = 0.1) -> np.ndarray:
-    """Times (S,) s along a path (S, 2) m with arc lengths s (S,) m: the fastest rest-to-rest motion under v_max (m/s),
-    |tangential acceleration| <= a_max and lateral acceleration v^2 kappa <= a_max (m/s^2).
-
-    The classic path-velocity split, written here because no library we use does it: the curvature kappa is the
-    heading change over `window` m of path; a forward and a backward pass bound v^2 by v^2 +- 2 a_max ds. The uniform
-    stretch of the spline's knots slows a whole leg for one tight spot (apartment: 0.33 against the polyline's 0.46 m/s).
-    """
-    n = len(s)
-    if n < 2 or s[-1] <= 1e-9:
-        return np.zeros(n)
-    heading = np.unwrap(np.arctan2(np.diff(xy[:, 1]), np.diff(xy[:, 0])))
-    heading = np.concatenate([heading[:1], heading])  # one per point
-    lo = np.searchsorted(s, s - 0.5 * window, side="left")
-    hi = np.minimum(np.searchsorted(s, s + 0.5 * window, side="right") - 1, n - 1)
-    kappa = np.abs(heading[hi] - heading[lo]) / np.maximum(s[hi] - s[lo], 1e-6)
-    v2 = np.minimum(v_max ** 2, a_max / np.maximum(kappa, 1e-9))
-    v2[0] = v2[-1] = 0.0
-    ds = np.diff(s)
-    for i in range(1, n):  # accelerate
-        v2[i] = min(v2[i], v2[i - 1] + 2.0 * a_max * ds[i - 1])
-    for i in range(n - 2, -1, -1):  # brake
-        v2[i] = min(v2[i], v2[i + 1] + 2.0 * a_max * ds[i])
-    v = np.sqrt(np.maximum(v2, 0.0))
-    mean_v = 0.5 * (v[1:] + v[:-1])
-    dt = np.zeros(n - 1)
-    moving = mean_v > 1e-9
-    dt[moving] = ds[moving] / mean_v[moving]
-    return np.concatenate([[0.0], np.cumsum(dt)])
+    if not bcfg.retime:  # the old uniform stretch of the knots
+        return MotionProfile(check * h * scale, xy, s, t_knots[1:] * scale, "bspline"), report
+    d1 = basis_matrix(n_ctrl, check, 1) @ P
+    d2 = basis_matrix(n_ctrl, check, 2) @ P
+    norm = np.linalg.norm(d1, axis=1)
+    kappa = np.zeros(len(check))
+    ok = norm > 1e-9  # the ends, at rest, have no tangent
+    kappa[ok] = np.abs(d1[ok, 0] * d2[ok, 1] - d1[ok, 1] * d2[ok, 0]) / norm[ok] ** 3
+    event_s = np.interp(t_knots[1:] / h, check, s)
+    s, xy, kappa, stops = insert_stop(s, xy, kappa, stop_length)
+    cap = None
+    if turn_times is not None:
+        starts = np.concatenate([[0.0], event_s[:-1]])
+        leg_caps = np.full(len(event_s), np.inf)
+        slow = np.asarray(turn_times, float) > 1e-9
+        leg_caps[slow] = 0.999 * (event_s - starts)[slow] / np.asarray(turn_times, float)[slow]
+        mid = 0.5 * (s[1:] + s[:-1])
+        cap = leg_caps[np.minimum(np.searchsorted(event_s, mid), len(event_s) - 1)]
+    times, speeds = speed_profile(s, kappa, v_max, a_max, cap, stops)
+    report.time_scale = float(times[-1] / max(total, 1e-9))
+    report.max_speed = float(speeds.max())
+    report.max_acceleration = float(profile_accelerations(s, speeds, kappa).max(initial=0.0))
+    return MotionProfile(times, xy, s, np.interp(event_s, s, times), "bspline", speeds, kappa), report
 
 
 def optimise_leg(points: np.ndarray, esdf: Esdf, model: RobotModel, bcfg: BsplineConfig) -> tuple[MotionProfile | None, SplineReport]:
@@ -341,14 +276,9 @@ def optimise_leg(points: np.ndarray, esdf: Esdf, model: RobotModel, bcfg: Bsplin
         return fit_spline(points, np.array([length]), np.array([length / v + 2.0 * v / bcfg.a_max]), esdf, model, bcfg)
 
 
-def _polyline_profile(points: np.ndarray, v: float) -> MotionProfile:
-    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    return MotionProfile(s / v, points.copy(), s, np.array([s[-1] / v]), "polyline")
-
-
 def _still_profile(xy: np.ndarray, n_events: int) -> MotionProfile:
-    return MotionProfile(np.zeros(1), np.asarray(xy, float).reshape(1, 2).copy(), np.zeros(1), np.zeros(n_events), "still")
+    return MotionProfile(np.zeros(1), np.asarray(xy, float).reshape(1, 2).copy(), np.zeros(1), np.zeros(n_events), "still",
+                         np.zeros(1), np.zeros(1))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -375,33 +305,6 @@ def _wrap(angle: float) -> float:
     return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
-def _toward(value: float, target: float, max_step: float) -> float:
-    delta = target - value
-    return target if abs(delta) <= max_step else value + math.copysign(max_step, delta)
-
-
-def _leg_paths(start: np.ndarray, legs: list[Leg], cfg: PathConfig, lookahead: float) -> tuple[list[tuple[Leg, np.ndarray]], bool]:
-    """The legs' polylines (m_k, 2) chained from start, up to l_exec + lookahead; and whether the last one was cut."""
-    out: list[tuple[Leg, np.ndarray]] = []
-    cur = np.asarray(start[:2], float)
-    planned = 0.0
-    for leg in legs:
-        if planned >= cfg.l_exec - 1e-9:
-            break
-        pts = np.asarray(leg.points, float)[:, :2] if len(leg.points) >= 2 else np.stack([cur, np.asarray(leg.target[:2], float)])
-        pts = np.concatenate([cur[None], pts[1:] if np.hypot(*(pts[0] - cur)) < 1e-6 else pts])
-        pts = pts[np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-9])]
-        length = polyline_length(pts)
-        budget = cfg.l_exec + lookahead - planned
-        if length > budget + 1e-9:
-            out.append((leg, _cut_path(pts, budget)))
-            return out, True
-        out.append((leg, pts))
-        planned += length
-        cur = pts[-1]
-    return out, False
-
-
 def _allocated_times(start: np.ndarray, legs: list[Leg], lengths: np.ndarray, model: RobotModel, v: float) -> np.ndarray:
     """t_lb of each leg (s): max(length / v, |dyaw| / yaw rate, |dpitch| / pitch rate) from the previous task."""
     prev = np.asarray(start, float)
@@ -420,13 +323,25 @@ def bspline_trajectory(start: np.ndarray, legs: list[Leg], model: RobotModel, cf
         return _bspline_trajectory(start, legs, model, cfg, esdf, bcfg or BsplineConfig())
 
 
+def _turn_times(start: np.ndarray, legs: list[Leg], model: RobotModel) -> np.ndarray:
+    """Time (s) each leg needs to turn yaw and pitch from the previous task's (or the start's) to its task's."""
+    prev = np.asarray(start, float)
+    out = []
+    for leg in legs:
+        tgt = np.asarray(leg.target, float)
+        out.append(max(abs(_wrap(tgt[3] - prev[3])) / model.yaw_rate, abs(tgt[4] - prev[4]) / model.pitch_rate))
+        prev = tgt
+    return np.array(out)
+
+
 def _bspline_trajectory(start: np.ndarray, legs: list[Leg], model: RobotModel, cfg: PathConfig, esdf: Esdf,
                         bcfg: BsplineConfig) -> tuple[SampledTrajectory, BsplineReport]:
     start = np.asarray(start, float)
     report = BsplineReport()
     v = min(bcfg.v_max, model.v_max)
-    ramp = v / bcfg.a_max
-    paths, truncated = _leg_paths(start, legs, cfg, bcfg.lookahead)
+    a_max = min(bcfg.a_max, model.a_max)
+    ramp = v / a_max
+    paths, truncated = leg_paths(start, legs, cfg, bcfg.lookahead)
     report.truncated = truncated
     # segments: (profile, [(leg, is_task)] in event order)
     segments: list[tuple[MotionProfile, list[tuple[Leg, bool]]]] = []
@@ -434,6 +349,8 @@ def _bspline_trajectory(start: np.ndarray, legs: list[Leg], model: RobotModel, c
         lengths = np.array([polyline_length(p) for _, p in paths])
         flags = [(leg, not (truncated and k == len(paths) - 1)) for k, (leg, _) in enumerate(paths)]
         ids = [leg.task_id for leg, _ in paths]
+        turns = _turn_times(start, [leg for leg, _ in paths], model)
+        turns[[not is_task for _, is_task in flags]] = 0.0  # a cut leg does not reach its task this iteration
         field_ = distance_field(esdf)
         if lengths.sum() < 1e-6:
             segments.append((_still_profile(start[:2], len(paths)), flags))
@@ -443,7 +360,8 @@ def _bspline_trajectory(start: np.ndarray, legs: list[Leg], model: RobotModel, c
             durations = _allocated_times(start, [leg for leg, _ in paths], lengths, model, v)
             durations[0] += ramp
             durations[-1] += ramp
-            profile, rep = fit_spline(joined, np.cumsum(lengths), durations, esdf, model, bcfg, field_)
+            profile, rep = fit_spline(joined, np.cumsum(lengths), durations, esdf, model, bcfg, field_,
+                                      turn_times=turns, stop_length=cfg.l_exec)
             rep.task_ids = ids
             if profile is not None:
                 segments.append((profile, flags))
@@ -451,77 +369,23 @@ def _bspline_trajectory(start: np.ndarray, legs: list[Leg], model: RobotModel, c
             else:
                 log.debug("bspline: one spline through tasks %s failed (%s); one spline per leg", ids, rep.reason)
                 report.mode = "per_leg"
+                before = 0.0  # executed length before this leg
                 for (leg, pts), flag, length in zip(paths, flags, lengths):
                     if length < 1e-6:
                         segments.append((_still_profile(pts[-1], 1), [flag]))
                         report.splines.append(SplineReport([leg.task_id], "still"))
                         continue
-                    profile, rep = fit_spline(pts, np.array([length]), np.array([length / v + 2 * ramp]), esdf, model, bcfg, field_)
+                    stop = cfg.l_exec - before
+                    profile, rep = fit_spline(pts, np.array([length]), np.array([length / v + 2 * ramp]), esdf, model, bcfg,
+                                              field_, stop_length=stop)
                     rep.task_ids = [leg.task_id]
                     if profile is None:
                         log.info("bspline: leg to task %d falls back to the polyline (%s)", leg.task_id, rep.reason)
-                        profile = _polyline_profile(pts, model.v_max)
+                        profile = polyline_profile(pts, v, a_max, np.array([length]), stop_length=stop)
                     segments.append((profile, [flag]))
                     report.splines.append(rep)
-    # sampling in time, as polyline_backend does
-    x, y, z, yaw, pitch = (float(c) for c in start)
-    t = travelled = 0.0
-    rows = [(0.0, x, y, z, yaw, pitch, False)]
-    reached: list[int] = []
-    next_view = cfg.sample_dt
-    eps = 1e-9
-    n_views = 0
-    max_time = cfg.max_views_per_robot * cfg.sample_dt + 1.0
-    stop = False
-    for prof, events in segments:
-        tau = s_now = 0.0
-        for (leg, is_task), tau_event in zip(events, prof.event_times):
-            goal_yaw, goal_pitch = _wrap(float(leg.target[3])), float(leg.target[4])
-            arrived = False
-            while not arrived:
-                if travelled >= cfg.l_exec - eps or t >= max_time or n_views >= cfg.max_views_per_robot:
-                    stop = True
-                    break
-                h = min(cfg.trajectory_dt, next_view - t)
-                dyaw = _wrap(goal_yaw - yaw)
-                need = max(tau_event - tau, abs(dyaw) / model.yaw_rate, abs(goal_pitch - pitch) / model.pitch_rate)
-                if not is_task:
-                    need = tau_event - tau
-                if need <= h + eps:
-                    h, arrived = max(need, 0.0), True
-                tau_new = min(tau + h, tau_event)
-                nx_, ny_, s_new = prof.at(tau_new)
-                if travelled + (s_new - s_now) > cfg.l_exec + eps:  # stop exactly at L_exec
-                    s_new = s_now + (cfg.l_exec - travelled)
-                    tau_new = max(prof.time_at_length(s_new), tau)
-                    h = tau_new - tau
-                    nx_, ny_, _ = prof.at(tau_new)
-                    arrived = False
-                travelled += max(s_new - s_now, 0.0)
-                s_now, tau = s_new, tau_new
-                x, y = nx_, ny_
-                if arrived and is_task:
-                    yaw, pitch = goal_yaw, goal_pitch
-                    reached.append(leg.task_id)
-                else:
-                    yaw = _wrap(yaw + math.copysign(min(abs(dyaw), model.yaw_rate * h), dyaw))
-                    pitch = _toward(pitch, goal_pitch, model.pitch_rate * h)
-                t += h
-                is_view = t >= next_view - eps or (arrived and is_task and cfg.view_at_tasks)
-                if h > eps or is_view:
-                    rows.append((t, x, y, z, yaw, pitch, is_view))
-                if is_view:
-                    next_view = t + cfg.sample_dt
-                    n_views += 1
-            if stop or not is_task:
-                stop = True
-                break
-        if stop:
-            break
-    if not rows[-1][6] and len(rows) > 1 and n_views < cfg.max_views_per_robot:
-        rows[-1] = (*rows[-1][:6], True)  # the last pose of the iteration is always captured
-    data = np.array([r[:6] for r in rows], float)
-    return SampledTrajectory(data[:, 0], data[:, 1:], np.array([r[6] for r in rows]), travelled, reached), report
+                    before += length
+    return sample_motion(start, segments, model, cfg), report
 
 
 _warned_no_esdf = False

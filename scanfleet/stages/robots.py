@@ -25,7 +25,7 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class RobotModel:
-    """Rate limits of one robot in SI units (m/s, rad/s, rad), from a RobotConfig."""
+    """Rate limits of one robot in SI units (m/s, rad/s, rad, m/s^2), from a RobotConfig."""
 
     camera_height: float
     footprint_radius: float
@@ -34,12 +34,13 @@ class RobotModel:
     pitch_rate: float
     pitch_min: float
     pitch_max: float
+    a_max: float = 0.5
 
     @classmethod
     def from_config(cls, cfg: RobotConfig) -> "RobotModel":
         """The model of a robot configured by cfg (degrees converted to radians)."""
         return cls(cfg.camera_height, cfg.footprint_radius, cfg.v_max, np.radians(cfg.yaw_rate_deg),
-                   np.radians(cfg.pitch_rate_deg), np.radians(cfg.pitch_min_deg), np.radians(cfg.pitch_max_deg))
+                   np.radians(cfg.pitch_rate_deg), np.radians(cfg.pitch_min_deg), np.radians(cfg.pitch_max_deg), cfg.a_max)
 
     def travel_time_lb(self, length, dyaw, dpitch):
         """t_lb (s) = max(length / v_max, |dyaw| / yaw rate, |dpitch| / pitch rate); arrays broadcast, dyaw is wrapped."""

@@ -55,7 +55,7 @@ def test_the_baselines_are_variants_a_sweep_can_run():
     assert bench.available_variants() == ["V1", "V2", "V3", "V4", "V5", "V6", "ACAMS", "MS3DSR"]
     for name in ("acams", "MS3DSR"):
         config = build_config("smoke", overrides=variant_overrides(name))
-        assert config.variant == name.upper() and config.paths.trajectory_backend == "polyline"
+        assert config.variant == name.upper() and config.paths.trajectory_backend == "bspline"
         assert "re-implementation" in bench.variant_description(name.upper())
     runs = sweep_runs(["tiny"], ["V6", "ACAMS", "MS3DSR"], [0], "smoke")
     assert len({r.run_id for r in runs}) == 3 and [r.config["variant"] for r in runs] == ["V6", "ACAMS", "MS3DSR"]

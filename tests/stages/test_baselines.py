@@ -277,7 +277,7 @@ def test_each_baseline_runs_in_the_loop_on_the_tiny_scene(name, gaussians, tmp_p
 
     cfg = build_config("smoke", overrides={"variant": name, "scene": "tiny", "capture.view_budget": 30,
                                            "gaussians.enabled": gaussians})
-    assert cfg.variant == name and cfg.paths.trajectory_backend == "polyline" and cfg.tasks.use_pitch
+    assert cfg.variant == name and cfg.paths.trajectory_backend == "bspline" and cfg.tasks.use_pitch
     summary = run_reconstruction(cfg, tmp_path, progress=False)
     assert summary.iterations >= 2 and 0 < summary.metrics["views"] <= 30 and summary.metrics["coverage"] > 0.3
     iters = sorted(summary.run_dir.glob("iter_*"))

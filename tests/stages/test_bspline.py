@@ -15,7 +15,7 @@ from scanfleet.stages.esdf import compute_esdf
 from scanfleet.config import BsplineConfig
 from scanfleet.stages.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 from scanfleet.stages.paths import plan_paths, trajectory_backend
-from scanfleet.stages.trajectories import Leg, SampledTrajectory, polyline_backend
+from scanfleet.stages.trajectories import Leg, SampledTrajectory, polyline_backend, profile_accelerations, speed_profile
 from scanfleet.stages.robots import RobotModel
 
 RES = 0.1
@@ -178,7 +178,8 @@ def test_config_validation_and_unknown_backend():
     tasks, assignment = one_task([1.0, 3.0, 1.0, 0.0, 0.0])
     with pytest.raises(ConfigError, match="trajectory_backend"):
         plan_paths(esdf, start[None], tasks, assignment, PathConfig(trajectory_backend="clothoid"), ROBOT)
-    assert trajectory_backend(PathConfig(), esdf) is polyline_backend
+    assert trajectory_backend(PathConfig(trajectory_backend="polyline"), esdf) is polyline_backend
+    assert PathConfig().trajectory_backend == "bspline"  # one motion model for every method
 
 
 def test_one_spline_passes_through_several_tasks_without_stopping():
@@ -232,34 +233,66 @@ def test_backend_reports_polyline_fallbacks_without_crashing(caplog):
     assert "1 of 2 legs fell back" in caplog.text
 
 
-def test_retimed_spline_keeps_its_path_and_limits_and_is_faster():
+def test_per_segment_timing_keeps_the_path_and_the_limits_and_is_faster():
     from dataclasses import replace
-
-    from scanfleet.stages.bspline import retime_path
 
     # a straight 4 m path: the trapezoid, 4 / 0.5 + 0.5 / 0.5 = 9 s (1 s of the way to accelerate and to brake)
     s = np.linspace(0.0, 4.0, 801)
-    xy = np.stack([s, np.zeros_like(s)], axis=1)
-    times = retime_path(xy, s, 0.5, 0.5)
-    assert times[-1] == pytest.approx(9.0, rel=1e-2)
+    times, speeds = speed_profile(s, np.zeros_like(s), 0.5, 0.5)
+    assert times[-1] == pytest.approx(9.0, rel=1e-3) and speeds.max() == pytest.approx(0.5)
     states, start, esdf = corridor_with_a_turn()
     path = np.array([[1.0, 1.0], [1.0, 5.5], [5.0, 5.5]])
-    stretched, _ = optimise_leg(path, esdf, MODEL, BsplineConfig())
-    bcfg = replace(BsplineConfig(), retime=True)
-    retimed, report = optimise_leg(path, esdf, MODEL, bcfg)
-    assert retimed is not None and retimed.duration < stretched.duration
-    np.testing.assert_allclose(retimed.xy, stretched.xy)  # the same geometry, only the timing changes
-    dt = np.diff(retimed.times)
-    v = np.diff(retimed.xy, axis=0) / dt[:, None]
-    speed = np.linalg.norm(v, axis=1)
-    assert speed.max() <= bcfg.v_max * 1.001
-    tangential = np.diff(speed) / (0.5 * (dt[1:] + dt[:-1]))
-    assert np.abs(tangential).max() <= bcfg.a_max * 1.1
-    # round the corner the lateral acceleration v * dheading/dt stays near a_max (the profile reads the curvature
-    # over 0.1 m of path, the samples here are 2.5 cm apart)
-    moving = speed > 0.05
-    heading = np.unwrap(np.arctan2(v[moving, 1], v[moving, 0]))
-    t_mid = 0.5 * (retimed.times[1:] + retimed.times[:-1])[moving]
-    lateral = speed[moving][1:] * np.abs(np.diff(heading)) / np.diff(t_mid)
-    assert np.percentile(lateral, 95) <= bcfg.a_max * 1.5
+    stretched, _ = optimise_leg(path, esdf, MODEL, replace(BsplineConfig(), retime=False))
+    bcfg = BsplineConfig()
+    timed, report = optimise_leg(path, esdf, MODEL, bcfg)
+    assert timed is not None and timed.duration < stretched.duration
+    np.testing.assert_allclose(timed.xy, stretched.xy)  # the same geometry, only the timing changes
+    # the spline's own derivatives: speed and tangential + centripetal acceleration within the limits
+    assert timed.speeds.max() <= bcfg.v_max + 1e-9
+    assert profile_accelerations(timed.s, timed.speeds, timed.curvature).max() <= bcfg.a_max * (1 + 1e-6)
+    assert report.max_acceleration <= bcfg.a_max * (1 + 1e-6)
+    # and close to what the limits allow: mean speed over the motion within 25 % of v_max on this 8.5 m L-path
+    assert timed.length / timed.duration >= 0.75 * bcfg.v_max
     assert report.min_clearance >= ROBOT.footprint_radius
+
+
+def executed_kinematics(traj):
+    """Speeds (T-1,) and accelerations (T-2,) of a sampled trajectory by divided differences (mean over each step)."""
+    t, xy = traj.t_s, traj.states[:, :2]
+    keep = np.concatenate([[True], np.diff(t) > 1e-9])
+    t, xy = t[keep], xy[keep]
+    v = np.diff(xy, axis=0) / np.diff(t)[:, None]
+    mid = 0.5 * (t[1:] + t[:-1])
+    a = np.diff(v, axis=0) / np.diff(mid)[:, None]
+    return np.linalg.norm(v, axis=1), np.linalg.norm(a, axis=1)
+
+
+@pytest.mark.parametrize("backend", ["bspline", "polyline"])
+def test_limits_hold_along_every_executed_trajectory(backend):
+    """Both backends under v_max and a_max: on the rows every trajectory_dt and views every 0.4 s, tasks with turns,
+    the cut at L_exec, and the robot at rest at the start and where L_exec ends."""
+    states = np.full((60, 40, 25), FREE, np.int8)
+    states[:, :, 0] = OCCUPIED
+    states[[0, -1], :, :] = OCCUPIED
+    states[:, [0, -1], :] = OCCUPIED
+    start = np.array([0.8, 0.8, 1.0, 0.0, 0.0])
+    esdf = esdf_of(states, start[None, :2])
+    targets = [np.array([2.5, 0.8, 1.0, 2.5, 0.0]), np.array([4.0, 1.5, 1.0, 0.4, 0.0]), np.array([4.5, 3.0, 1.0, -1.2, -0.2]),
+               np.array([1.0, 3.0, 1.0, 0.0, 0.0])]
+    legs, prev = [], start
+    for k, tgt in enumerate(targets):
+        legs.append(Leg(np.stack([prev[:2], 0.5 * (prev[:2] + tgt[:2]) + [0.2, -0.2], tgt[:2]]), tgt, 20 + k))
+        prev = tgt
+    for l_exec in (20.0, 4.0):
+        cfg = PathConfig(l_exec=l_exec, max_views_per_robot=200, trajectory_backend=backend)
+        traj = trajectory_backend(cfg, esdf, BsplineConfig())(start, legs, MODEL, cfg)
+        speed, acc = executed_kinematics(traj)
+        assert traj.length_m > 3.9
+        assert speed.max() <= MODEL.v_max * 1.001
+        assert acc.max() <= MODEL.a_max * 1.05, (backend, l_exec, acc.max())
+        assert speed[0] < 0.06 and speed[-1] < 0.06  # from rest, to rest
+        views = traj.t_s[traj.is_view]
+        assert np.diff(views).max() <= cfg.sample_dt + 1e-9
+        assert np.abs(np.diff(traj.states[:, 3])).max() <= MODEL.yaw_rate * cfg.trajectory_dt + 1e-6
+
+

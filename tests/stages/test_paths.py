@@ -14,7 +14,7 @@ from scanfleet.stages.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 from scanfleet.stages.paths import (
     path_cost, plan_paths, solve_greedy, solve_held_karp, solve_open_atsp, solve_ortools,
 )
-from scanfleet.config import EsdfConfig, PathConfig
+from scanfleet.config import BsplineConfig, EsdfConfig, PathConfig
 from scanfleet.schema import TOURS, TRAJECTORIES, make_table
 from scanfleet.stages.robots import RobotModel, travel_time_lb
 
@@ -135,8 +135,9 @@ def test_executed_path_is_at_most_l_exec_with_views_every_0_4_s():
     dyaw = np.abs(np.angle(np.exp(1j * np.diff(np.concatenate([start[:, 3], views[:, 3]])))))
     assert np.all(dyaw <= np.radians(ROBOT.yaw_rate_deg) * gaps + 1e-6)
     # task 1 is reached, facing its yaw, with a view taken there
-    reached = np.all(np.isclose(views[:, :2], [5.0, 1.0]), axis=1)
-    assert reached.any() and views[reached][0, 3] == pytest.approx(-np.pi / 2)
+    # (the default B-spline passes a task within bspline.waypoint_tolerance, not through it)
+    reached = np.linalg.norm(views[:, :2] - [5.0, 1.0], axis=1) <= BsplineConfig().waypoint_tolerance
+    assert reached.any() and np.isclose(views[reached][:, 3], -np.pi / 2).any()
     # the new robot state is the last view; the trajectory starts at the robot at t = 0
     np.testing.assert_allclose(plan.robot_states[0], views[-1])
     traj = plan.trajectories
