@@ -467,6 +467,18 @@ class Run:
             con.close()
 
 
+def robot_activity(run: Run) -> pd.DataFrame:
+    """What each robot did per iteration (scanfleet.activity's robot_activity table) of a stored run, also of runs
+    made before final/robot_activity.parquet existed: mode, tasks given / reached / dropped, moving vs turning, speeds."""
+    from scanfleet.activity import robot_activity as activity_table, stored_activity_inputs
+
+    stored = run.run_dir / "final" / "robot_activity.parquet"
+    if stored.is_file():
+        return read_verified(stored, None).to_pandas()
+    n_robots = int(run.config.get("robots", 1))
+    return activity_table(stored_activity_inputs(run.store.outputs, run.iterations()), n_robots).to_pandas()
+
+
 def run_from_env(variable: str = "SCANFLEET_RUN", out_dir: str | Path = "runs") -> Run:
     """The run named by an environment variable (a run folder, a folder of runs or a run id), else the newest under out_dir."""
     return load_run(os.environ.get(variable) or None, out_dir)

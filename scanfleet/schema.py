@@ -448,6 +448,32 @@ SURFACE_ELEMENT_VISITS = _schema(
     "MS3DSR planner state: how often each surface element's viewpoint was reached",
 )
 
+ROBOT_ACTIVITY = _schema(
+    [
+        _f("iteration", pa.int32()),
+        _f("robot", pa.int32(), doc="robot index, 0-based"),
+        _f("mode", pa.string(), doc="'exploration' or 'reconstruction' (assign_modes), 'pooled' when modes are off"),
+        _f("exp_tasks_assigned", pa.int32(), "tasks", doc="exploration tasks the robot was given"),
+        _f("rec_tasks_assigned", pa.int32(), "tasks", doc="reconstruction tasks the robot was given"),
+        _f("exp_tasks_reached", pa.int32(), "tasks", doc="exploration tasks its executed path reached"),
+        _f("rec_tasks_reached", pa.int32(), "tasks", doc="reconstruction tasks its executed path reached"),
+        _f("rec_tasks_unreachable", pa.int32(), "tasks", doc="reconstruction tasks dropped from its tour as unreachable"),
+        _f("rec_tasks_not_reached", pa.int32(), "tasks", doc="reconstruction tasks in its tour left for a later iteration (past L_exec)"),
+        _f("rec_tasks_generated", pa.int32(), "tasks", doc="reconstruction tasks generated this iteration (whole fleet)"),
+        _f("rec_tasks_unassigned", pa.int32(), "tasks", doc="of those, given to no robot (whole fleet)"),
+        _f("idle", pa.bool_(), doc="no task given and no motion this iteration"),
+        _f("duration_s", pa.float64(), "s", doc="time of this iteration's motion"),
+        _f("moving_s", pa.float64(), "s", doc="time the robot's position changed"),
+        _f("turning_s", pa.float64(), "s", doc="time it stood still while yaw or pitch turned"),
+        _f("length_m", pa.float64(), "m", doc="distance driven"),
+        _f("mean_speed", pa.float64(), "m/s", doc="length_m / duration_s (0 when still)"),
+        _f("max_speed", pa.float64(), "m/s", doc="largest speed between consecutive trajectory rows"),
+        _f("max_acceleration", pa.float64(), "m/s^2", doc="largest |dv/dt| between consecutive row intervals (divided differences)"),
+        _f("views", pa.int32(), "views", doc="views it took along the trajectory"),
+    ],
+    "what each robot did in each iteration: mode, tasks taken and reached, time moving vs turning, speeds (final/robot_activity)",
+)
+
 ARTIFACTS: dict[str, pa.Schema] = {
     "frames": FRAMES,
     "viewpoints": VIEWPOINTS,
@@ -480,6 +506,7 @@ ARTIFACTS: dict[str, pa.Schema] = {
     "modes": MODES,
     "surface_elements": SURFACE_ELEMENTS,
     "surface_element_visits": SURFACE_ELEMENT_VISITS,
+    "robot_activity": ROBOT_ACTIVITY,
 }
 
 

@@ -18,7 +18,7 @@ LAYERS = {
     "store": ("scanfleet.store",),
     "stages": ("scanfleet.stages",),
     "sources": ("scanfleet.datasets",),
-    "metrics": ("scanfleet.metrics", "scanfleet.segment_metrics", "scanfleet.plots"),
+    "metrics": ("scanfleet.metrics", "scanfleet.segment_metrics", "scanfleet.plots", "scanfleet.activity"),
     "run": ("scanfleet.run",),
     "flows": ("scanfleet.flows", "scanfleet.inspect", "scanfleet.viewer"),
     "face": ("scanfleet.cli", "scanfleet.__main__"),

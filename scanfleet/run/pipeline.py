@@ -23,6 +23,7 @@ from typing import Any, Callable, Protocol
 import numpy as np
 import open3d as o3d
 import pyarrow as pa
+import pyarrow.parquet as pq
 from tqdm.auto import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
@@ -33,6 +34,7 @@ from scanfleet.errors import StoreError
 from scanfleet.geometry import pose_to_viewpoint
 from scanfleet.metrics import (Metric, coverage, geometry_metrics, metrics_dict, metrics_table,
                                reachable_free_space, sample_mesh_points)
+from scanfleet.activity import activity_metrics, robot_activity, save_activity_plot, stored_activity_inputs
 from scanfleet.plots import save_occupancy_topdown, save_run_topdown
 from scanfleet.run.captures import build_capture
 from scanfleet.run.context import MapState, RunContext, new_maps, restore_maps
@@ -401,6 +403,7 @@ def finalize_run(ctx: RunContext, maps: MapState, views: int, iterations: int) -
         metrics += _gaussian_products(ctx, iterations - 1)
     if ctx.scene is not None and cfg.capture.source in ("planner", "sweep", "trajectory"):
         metrics += _coverage_over_time(ctx, iterations)
+    metrics += _robot_activity(ctx, iterations)  # after the coverage, which its picture shows
     table = metrics_table(metrics)
     ctx.store.write_final_table("metrics", table)
     save_occupancy_topdown(maps.occupancy, ctx.store.final_dir / "occupancy_topdown.png", camera_height=cfg.robot.camera_height)
@@ -446,6 +449,18 @@ def _planning_metrics(ctx: RunContext, iterations: int) -> list:
         metrics.append(Metric("path_length_m", float(lengths.sum()), "m", "path length of all robots (P.L.)"))
         metrics += [Metric(f"path_length_robot{r}_m", float(v), "m", f"path length of robot {r}") for r, v in enumerate(lengths)]
     return metrics
+
+
+def _robot_activity(ctx: RunContext, iterations: int) -> list:
+    """final/robot_activity.parquet and .png (what each robot did per iteration) and its speed metrics; planner runs only."""
+    if ctx.config.capture.source != "planner" or not iterations:
+        return []
+    activity = robot_activity(stored_activity_inputs(ctx.store.outputs, range(iterations)), ctx.config.robots)
+    ctx.store.write_final_table("robot_activity", activity)
+    coverage_path = ctx.store.final_dir / "coverage.parquet"
+    coverage_table = pq.read_table(coverage_path) if coverage_path.is_file() else None
+    save_activity_plot(activity, ctx.store.final_dir / "robot_activity.png", coverage_table, title=ctx.store.run_id)
+    return activity_metrics(activity)
 
 
 def _coverage_over_time(ctx: RunContext, iterations: int) -> list:

@@ -47,7 +47,7 @@ from scanfleet.config import BsplineConfig, PathConfig
 from scanfleet.stages.esdf import Esdf
 from scanfleet.stages.trajectories import (Leg, MotionProfile, SampledTrajectory, insert_stop, leg_paths, polyline_backend,
                                            polyline_length, polyline_profile, profile_accelerations, resample_path,
-                                           sample_motion, speed_profile)
+                                           sample_to_rest, speed_profile)
 from scanfleet.stages.robots import RobotModel
 
 log = logging.getLogger(__name__)
@@ -265,7 +265,8 @@ def fit_spline(points: np.ndarray, waypoint_s: np.ndarray, durations: np.ndarray
     report.time_scale = float(times[-1] / max(total, 1e-9))
     report.max_speed = float(speeds.max())
     report.max_acceleration = float(profile_accelerations(s, speeds, kappa).max(initial=0.0))
-    return MotionProfile(times, xy, s, np.interp(event_s, s, times), "bspline", speeds, kappa), report
+    return MotionProfile(times, xy, s, np.interp(event_s, s, times), "bspline", speeds, kappa, cap, stops, event_s,
+                         (v_max, a_max)), report
 
 
 def optimise_leg(points: np.ndarray, esdf: Esdf, model: RobotModel, bcfg: BsplineConfig) -> tuple[MotionProfile | None, SplineReport]:
@@ -277,8 +278,7 @@ def optimise_leg(points: np.ndarray, esdf: Esdf, model: RobotModel, bcfg: Bsplin
 
 
 def _still_profile(xy: np.ndarray, n_events: int) -> MotionProfile:
-    return MotionProfile(np.zeros(1), np.asarray(xy, float).reshape(1, 2).copy(), np.zeros(1), np.zeros(n_events), "still",
-                         np.zeros(1), np.zeros(1))
+    return MotionProfile(np.zeros(1), np.asarray(xy, float).reshape(1, 2).copy(), np.zeros(1), np.zeros(n_events), "still")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -385,7 +385,7 @@ def _bspline_trajectory(start: np.ndarray, legs: list[Leg], model: RobotModel, c
                     segments.append((profile, [flag]))
                     report.splines.append(rep)
                     before += length
-    return sample_motion(start, segments, model, cfg), report
+    return sample_to_rest(start, segments, model, cfg), report
 
 
 _warned_no_esdf = False

@@ -52,6 +52,7 @@ class SampledTrajectory:
     is_view: np.ndarray
     length_m: float
     tasks_reached: list[int]
+    cut: tuple[int, float] | None = None  # (segment, profile time s) where the view cap stopped a moving robot
 
 
 @dataclass
@@ -69,6 +70,30 @@ class MotionProfile:
     kind: str  # 'bspline', 'polyline' or 'still'
     speeds: np.ndarray | None = None
     curvature: np.ndarray | None = None  # (S,) 1/m of the path at the samples (0 for straight segments)
+    speed_cap: np.ndarray | None = None  # (S - 1,) m/s per segment (None: v_max only)
+    stops: np.ndarray | None = None  # (S,) bool, where the robot is at rest
+    event_s: np.ndarray | None = None  # (K,) arc lengths of the events
+    limits: tuple[float, float] = (0.0, 0.0)  # (v_max, a_max) the profile was timed with
+
+    def stopped_at(self, stop_length: float) -> "MotionProfile":
+        """The same path retimed to come to rest at arc length stop_length (m) and end there (a timed profile only)."""
+        if self.speeds is None or self.curvature is None or self.event_s is None:
+            raise ValueError("stopped_at needs a profile timed by speed_profile")
+        s, xy, kappa, new_stops = insert_stop(self.s, self.xy, self.curvature, stop_length)
+        old_stops = np.zeros(len(self.s), bool) if self.stops is None else self.stops
+        cap = self.speed_cap
+        if len(s) != len(self.s):  # a sample was inserted at k: the two halves of the old segment keep its cap
+            k = int(np.nonzero(new_stops)[0][0])
+            old_stops = np.insert(old_stops, k, False)
+            cap = None if cap is None else np.insert(cap, k, cap[k - 1])
+        stops = new_stops | old_stops
+        keep = s <= stop_length + 1e-9
+        s, xy, kappa, stops = s[keep], xy[keep], kappa[keep], stops[keep]
+        cap = None if cap is None else cap[: len(s) - 1]
+        times, speeds = speed_profile(s, kappa, *self.limits, cap, stops)
+        event_s = np.minimum(self.event_s, s[-1])
+        return MotionProfile(times, xy, s, np.interp(event_s, s, times), self.kind, speeds, kappa, cap, stops, event_s,
+                             self.limits)
 
     @property
     def duration(self) -> float:
@@ -248,8 +273,9 @@ def polyline_profile(points: np.ndarray, v_max: float, a_max: float, event_lengt
     dense, xy, kappa, stops = insert_stop(dense, xy, kappa, stop_length)
     stops[np.isin(dense, vertices)] = True
     times, speeds = speed_profile(dense, kappa, v_max, a_max, stops=stops)
-    events = np.interp(np.asarray(event_lengths, float), dense, times)
-    return MotionProfile(times, xy, dense, events, "polyline", speeds, kappa)
+    event_s = np.asarray(event_lengths, float)
+    return MotionProfile(times, xy, dense, np.interp(event_s, dense, times), "polyline", speeds, kappa, None, stops, event_s,
+                         (v_max, a_max))
 
 
 def _wrap(angle: float) -> float:
@@ -279,13 +305,17 @@ def sample_motion(start: np.ndarray, segments: list[tuple[MotionProfile, list[tu
     n_views = 0
     max_time = cfg.max_views_per_robot * cfg.sample_dt + 1.0
     stop = False
-    for prof, events in segments:
+    cut = None
+    for index, (prof, events) in enumerate(segments):
         tau = s_now = 0.0
         for (leg, is_task), tau_event in zip(events, prof.event_times):
             goal_yaw, goal_pitch = _wrap(float(leg.target[3])), float(leg.target[4])
             arrived = False
             while not arrived:
                 if travelled >= cfg.l_exec - eps or t >= max_time or n_views >= cfg.max_views_per_robot:
+                    if travelled < cfg.l_exec - eps and prof.speeds is not None and tau < prof.duration - eps:
+                        speed = float(np.interp(tau, prof.times, prof.speeds))
+                        cut = (index, tau) if speed > 1e-3 else None
                     stop = True
                     break
                 h = min(cfg.trajectory_dt, next_view - t)
@@ -327,7 +357,31 @@ def sample_motion(start: np.ndarray, segments: list[tuple[MotionProfile, list[tu
     if not rows[-1][6] and len(rows) > 1 and n_views < cfg.max_views_per_robot:
         rows[-1] = (*rows[-1][:6], True)  # the last pose of the iteration is always captured
     data = np.array([r[:6] for r in rows], float)
-    return SampledTrajectory(data[:, 0], data[:, 1:], np.array([r[6] for r in rows]), travelled, reached)
+    return SampledTrajectory(data[:, 0], data[:, 1:], np.array([r[6] for r in rows]), travelled, reached, cut)
+
+
+def sample_to_rest(start: np.ndarray, segments: list[tuple[MotionProfile, list[tuple[Leg, bool]]]], model: RobotModel,
+                   cfg: PathConfig, tries: int = 4) -> SampledTrajectory:
+    """sample_motion, with a robot that the view cap (max_views_per_robot) would stop while moving brought to rest
+    in time instead: its profile is retimed to stop where it would be half a braking time before the cut, and the
+    segments after it dropped, until the motion ends at rest (at most `tries` times; then the last cut stands)."""
+    segments = list(segments)
+    traj = sample_motion(start, segments, model, cfg)
+    for _ in range(tries):
+        if traj.cut is None:
+            break
+        index, tau = traj.cut
+        prof, events = segments[index]
+        v_max, a_max = prof.limits
+        back = 0.5 * v_max / a_max if a_max > 0 else 0.0
+        stop_s = prof.length_at(max(tau - back, 0.0))
+        if stop_s <= 1e-6:
+            segments = segments[:index]
+        else:
+            flags = [(leg, is_task and prof.event_s[k] <= stop_s + 1e-9) for k, (leg, is_task) in enumerate(events)]
+            segments = segments[:index] + [(prof.stopped_at(stop_s), flags)]
+        traj = sample_motion(start, segments, model, cfg)
+    return traj
 
 
 def polyline_backend(start: np.ndarray, legs: list[Leg], model: RobotModel, cfg: PathConfig) -> SampledTrajectory:
@@ -339,7 +393,7 @@ def polyline_backend(start: np.ndarray, legs: list[Leg], model: RobotModel, cfg:
     lengths = np.cumsum([polyline_length(p) for _, p in paths])
     profile = polyline_profile(joined, model.v_max, model.a_max, lengths, stop_length=cfg.l_exec)
     events = [(leg, not (truncated and k == len(paths) - 1)) for k, (leg, _) in enumerate(paths)]
-    return sample_motion(start, [(profile, events)], model, cfg)
+    return sample_to_rest(start, [(profile, events)], model, cfg)
 
 
 TrajectoryBackend = Callable[[np.ndarray, list[Leg], RobotModel, PathConfig], SampledTrajectory]

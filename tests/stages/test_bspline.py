@@ -270,7 +270,7 @@ def executed_kinematics(traj):
 @pytest.mark.parametrize("backend", ["bspline", "polyline"])
 def test_limits_hold_along_every_executed_trajectory(backend):
     """Both backends under v_max and a_max: on the rows every trajectory_dt and views every 0.4 s, tasks with turns,
-    the cut at L_exec, and the robot at rest at the start and where L_exec ends."""
+    the cut at L_exec or by the view cap, and the robot at rest at the start and where its motion ends."""
     states = np.full((60, 40, 25), FREE, np.int8)
     states[:, :, 0] = OCCUPIED
     states[[0, -1], :, :] = OCCUPIED
@@ -283,11 +283,11 @@ def test_limits_hold_along_every_executed_trajectory(backend):
     for k, tgt in enumerate(targets):
         legs.append(Leg(np.stack([prev[:2], 0.5 * (prev[:2] + tgt[:2]) + [0.2, -0.2], tgt[:2]]), tgt, 20 + k))
         prev = tgt
-    for l_exec in (20.0, 4.0):
-        cfg = PathConfig(l_exec=l_exec, max_views_per_robot=200, trajectory_backend=backend)
+    for l_exec, max_views in ((20.0, 200), (4.0, 200), (20.0, 12)):  # all legs; cut at L_exec; cut by the view cap
+        cfg = PathConfig(l_exec=l_exec, max_views_per_robot=max_views, trajectory_backend=backend)
         traj = trajectory_backend(cfg, esdf, BsplineConfig())(start, legs, MODEL, cfg)
         speed, acc = executed_kinematics(traj)
-        assert traj.length_m > 3.9
+        assert traj.length_m > (3.9 if max_views > 12 else 1.0)
         assert speed.max() <= MODEL.v_max * 1.001
         assert acc.max() <= MODEL.a_max * 1.05, (backend, l_exec, acc.max())
         assert speed[0] < 0.06 and speed[-1] < 0.06  # from rest, to rest
