@@ -22,6 +22,9 @@ import pyarrow as pa
 from scanfleet.metrics import Metric
 from scanfleet.schema import empty_table, make_table
 
+MIN_KINEMATIC_DT = 0.05
+"""Shortest step (s) over which trajectory_kinematics measures a velocity (half the default trajectory_dt)."""
+
 ACTIVITY_INPUTS = {"generate_tasks": ("tasks",), "assign_modes": ("modes",), "cluster": ("assignment", "modes"),
                    "plan_paths": ("tours", "trajectories", "next_views")}
 """The stage outputs (stage -> artifacts) robot_activity reads per iteration; a later stage's `modes` wins."""
@@ -42,16 +45,26 @@ def trajectory_kinematics(t_s: np.ndarray, xy: np.ndarray, angles: np.ndarray) -
     step = np.linalg.norm(np.diff(xy, axis=0), axis=1)
     turn = np.abs((np.diff(angles, axis=0) + np.pi) % (2 * np.pi) - np.pi).sum(axis=1)
     moving = step > 1e-6
-    velocity = np.diff(xy, axis=0) / dt[:, None]
+    # speeds and accelerations over steps of at least MIN_KINEMATIC_DT: a view or a task splits a step into slivers
+    # (down to milliseconds) whose few-millimetre chords of the sampled path would stand for a velocity direction
+    coarse = [0]
+    for i in range(1, len(t_s)):
+        if t_s[i] - t_s[coarse[-1]] >= MIN_KINEMATIC_DT - 1e-9 or i == len(t_s) - 1:
+            coarse.append(i)
+    if len(coarse) > 2 and t_s[coarse[-1]] - t_s[coarse[-2]] < MIN_KINEMATIC_DT - 1e-9:
+        del coarse[-2]  # the last row always stays: merge the sliver before it
+    tc, xyc = t_s[coarse], xy[coarse]
+    velocity = np.diff(xyc, axis=0) / np.diff(tc)[:, None]
+    t_s = tc
     # at rest before and after: a zero velocity over a vanishing interval at each end
     v_all = np.concatenate([np.zeros((1, 2)), velocity, np.zeros((1, 2))])
     mid = np.concatenate([[t_s[0]], 0.5 * (t_s[1:] + t_s[:-1]), [t_s[-1]]])
     acc = np.linalg.norm(np.diff(v_all, axis=0), axis=1) / np.maximum(np.diff(mid), 1e-9)
-    duration = float(t_s[-1] - t_s[0])
+    duration = float(tc[-1] - tc[0])
     length = float(step.sum())
     out.update(duration_s=duration, moving_s=float(dt[moving].sum()), turning_s=float(dt[~moving & (turn > 1e-6)].sum()),
                length_m=length, mean_speed=length / duration if duration > 0 else 0.0,
-               max_speed=float((step / dt).max()), max_acceleration=float(acc.max()))
+               max_speed=float(np.linalg.norm(velocity, axis=1).max()), max_acceleration=float(acc.max()))
     return out
 
 
