@@ -469,7 +469,7 @@ ROBOT_ACTIVITY = _schema(
         _f("mean_speed", pa.float64(), "m/s", doc="length_m / duration_s (0 when still)"),
         _f("max_speed", pa.float64(), "m/s", doc="largest speed between consecutive trajectory rows"),
         _f("max_acceleration", pa.float64(), "m/s^2", doc="largest |dv/dt| between consecutive row intervals (divided differences)"),
-        _f("views", pa.int32(), "views", doc="views it took along the trajectory"),
+        _f("views", pa.int32(), "views", doc="views planned along its trajectory (the run's view budget may keep fewer)"),
     ],
     "what each robot did in each iteration: mode, tasks taken and reached, time moving vs turning, speeds (final/robot_activity)",
 )

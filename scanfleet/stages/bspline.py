@@ -16,17 +16,21 @@ control points to minimise
 
 with d_ESDF the ESDF's distance field (to obstacle and, by default, unknown cell centres) read by
 bilinear interpolation, with its gradient, and V_i, A_i the control points of the spline's derivatives,
-which bound its speed and acceleration (convex hull property). Time is then reallocated (the knot
-interval stretched) until max |V_i| <= v_max and max |A_i| <= a_max. The result is checked on samples
-every `sample_spacing` m: clearance (ESDF distance minus half a cell) at least the footprint radius, each
-task passed within `waypoint_tolerance`, a time scale within `max_time_scale`. If the check fails, each
-leg gets its own rest-to-rest spline, and a leg whose spline still fails falls back to the polyline at
-v_max (logged).
+which bound its speed and acceleration (convex hull property). The geometry is checked on samples every
+`sample_spacing` m / 2: clearance (ESDF distance minus half a cell) at least the footprint radius, each
+task passed within `waypoint_tolerance`, and the knot stretch that would make max |V_i| <= v_max and
+max |A_i| <= a_max within `max_time_scale` (a wiggly fit fails it). If the check fails, each leg gets its
+own rest-to-rest spline, and a leg whose spline still fails falls back to the polyline (trapezoidal
+speed, at rest at its vertices; logged).
 
-Sampling is that of the polyline backend: the position follows the spline in time, yaw and pitch turn
-toward the next task's at their rate limits (the allocation leaves the time for it; otherwise the robot
-waits at the task), a view is taken every `sample_dt` s, at each task passed and at the end, the
-executed length stops at `l_exec`, at most `max_views_per_robot` views.
+Time allocation per segment (`bspline.retime`, the default): the spline's samples, with the curvature
+from its first and second derivatives, are timed by `scanfleet.stages.trajectories.speed_profile` (the
+fastest motion under v_max and a_max over tangential and centripetal acceleration together, at rest at
+both ends and where L_exec ends), each leg no faster than length / turn time so that yaw and pitch,
+turning toward the task's at their rate limits while the robot drives, are there when it is.
+`sample_to_rest` then samples it like the polyline backend: a view every `sample_dt` s, at each task
+passed and at the end, at most `max_views_per_robot` views (a robot the cap would stop while moving is
+brought to rest before it). `retime=False` keeps the old uniform stretch of the knots.
 
 The backend's signature is that of `polyline_backend` (start, legs, model, cfg); the ESDF and the
 BsplineConfig come as keyword arguments (`scanfleet.stages.paths.trajectory_backend` binds them from
