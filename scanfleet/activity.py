@@ -175,7 +175,8 @@ def save_activity_plot(activity: pa.Table, path: Path, coverage: pa.Table | None
         idle = d["idle"].to_numpy()
         axes[0].scatter(x[idle], np.zeros(idle.sum()), marker="x", color=color)
         axes[1].bar(x, d["exp_tasks_assigned"], width, color=color, alpha=0.35)
-        axes[1].bar(x, d["rec_tasks_assigned"], width, bottom=d["exp_tasks_assigned"], color=color, hatch="//", edgecolor="k")
+        axes[1].bar(x, d["rec_tasks_assigned"], width, bottom=d["exp_tasks_assigned"], color=color, hatch="//",
+                    edgecolor=["k" if n > 0 else "none" for n in d["rec_tasks_assigned"]])
         axes[1].scatter(x, d["exp_tasks_reached"] + d["rec_tasks_reached"], marker="o", s=12, color="k")
     axes[0].set_ylabel("s (light: turning)")
     axes[0].set_title((title + ": " if title else "") + "motion per robot and iteration (black edge: reconstruction mode, x: idle)")
@@ -191,6 +192,10 @@ def save_activity_plot(activity: pa.Table, path: Path, coverage: pa.Table | None
         axes[2].legend(fontsize=7, ncol=5)
     axes[2].set_ylabel("reconstruction tasks")
     axes[2].set_xlabel("iteration")
+    if len(df):
+        ticks = np.unique(df["iteration"].to_numpy())
+        for ax in axes[:3]:
+            ax.set_xticks(ticks if len(ticks) <= 30 else ticks[:: int(np.ceil(len(ticks) / 30))])
     if n_panels == 4:
         axes[3].plot(coverage["views"].to_numpy(), coverage["coverage"].to_numpy(), marker=".")
         axes[3].set_xlabel("views")
