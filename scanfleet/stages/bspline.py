@@ -278,7 +278,8 @@ def optimise_leg(points: np.ndarray, esdf: Esdf, model: RobotModel, bcfg: Bsplin
     v = min(bcfg.v_max, model.v_max)
     length = polyline_length(points)
     with _single_blas_thread():
-        return fit_spline(points, np.array([length]), np.array([length / v + 2.0 * v / bcfg.a_max]), esdf, model, bcfg)
+        return fit_spline(points, np.array([length]), np.array([length / v + 2.0 * v / min(bcfg.a_max, model.a_max)]), esdf,
+                          model, bcfg)
 
 
 def _still_profile(xy: np.ndarray, n_events: int) -> MotionProfile:

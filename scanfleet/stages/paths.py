@@ -11,12 +11,12 @@ distances as A* from each pair, at once for all targets). The open tour (no retu
 recorded in the tours table as 'unreachable'.
 
 The executed path follows the tour: the grid path to the first tasks, shortcut against the
-traversable map (the inflated obstacle map), is timed by a trajectory backend. The 'polyline'
-backend moves at v_max along it while yaw and pitch turn toward the next task's at their rate
-limits (the robot waits at a task until both are reached), and takes a view every `sample_dt`
-seconds (and at each task reached), until the executed length reaches `l_exec` or the tour ends.
-`paths.trajectory_backend` picks the backend: 'polyline' (`scanfleet.stages.trajectories`) or
-'bspline' (`scanfleet.stages.bspline`, which reads the ESDF and the `bspline` config section passed in).
+traversable map (the inflated obstacle map), is timed by a trajectory backend under the robot's v_max and
+a_max while yaw and pitch turn toward the next task's at their rate limits, and takes a view every
+`sample_dt` seconds (and at each task reached), until the executed length reaches `l_exec` or the tour
+ends, at rest at both ends. `paths.trajectory_backend` picks the backend: 'bspline' (the default for every
+method, `scanfleet.stages.bspline`, which reads the ESDF and the `bspline` config section passed in) or
+'polyline' (for debugging, `scanfleet.stages.trajectories`: trapezoidal speed, at rest at each vertex).
 
 One planning iteration (ESDF, frontiers, tasks, modes, assignment, paths) is chained by
 `scanfleet.run.planning.plan_iteration`.
