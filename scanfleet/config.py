@@ -60,6 +60,8 @@ class RobotConfig:
     """Radius of the robot's footprint in metres, for collision checks."""
     v_max: float = 0.5
     """Maximum speed in m/s."""
+    a_max: float = 0.5
+    """Maximum acceleration in m/s^2 (tangential and centripetal together), for every trajectory backend."""
     yaw_rate_deg: float = 60.0
     """Maximum yaw rate in degrees per second."""
     pitch_rate_deg: float = 30.0
@@ -72,7 +74,8 @@ class RobotConfig:
     def validate(self) -> None:
         _require(self.camera_height > 0, "robot.camera_height must be positive")
         _require(self.footprint_radius > 0, "robot.footprint_radius must be positive")
-        _require(self.v_max > 0 and self.yaw_rate_deg > 0 and self.pitch_rate_deg > 0, "robot rate limits must be positive")
+        _require(self.v_max > 0 and self.a_max > 0 and self.yaw_rate_deg > 0 and self.pitch_rate_deg > 0,
+                 "robot rate limits (v_max, a_max, yaw_rate_deg, pitch_rate_deg) must be positive")
         _require(-90 <= self.pitch_min_deg <= self.pitch_max_deg <= 90, "robot pitch limits must satisfy -90 <= pitch_min_deg <= pitch_max_deg <= 90")
 
 
@@ -349,9 +352,10 @@ class PathConfig:
     """Cap on the views a robot takes in one iteration (turning in place also takes views)."""
     view_at_tasks: bool = True
     """Also take a view exactly at each task reached (the step is cut short there)."""
-    trajectory_backend: str = "polyline"
-    """How the executed path is timed and sampled: 'polyline' (smoothed grid path at v_max, rate-limited yaw/pitch) or
-    'bspline' (an optimised B-spline through the legs, see the bspline section; V6)."""
+    trajectory_backend: str = "bspline"
+    """How the executed path is timed and sampled, for every method: 'bspline' (an optimised B-spline through the legs,
+    see the bspline section, timed per segment under robot.v_max / robot.a_max) or 'polyline' (for debugging: the grid
+    path's straight segments with a trapezoidal speed profile, at rest at each vertex, under the same limits)."""
     snap_radius: float = 1.0
     """A robot or task off the traversable map is moved to the nearest traversable cell within this distance (m)."""
 
@@ -498,11 +502,100 @@ class ClipProposerConfig:
 
 
 @dataclass(frozen=True)
+class PackagedProposerConfig:
+    """The `packaged` proposer: MobileSAM masks, SSD-MobileNetV2 COCO and EfficientNet-lite3 labels (weights from PyPI packages)."""
+
+    encoder_size: int = 512
+    """MobileSAM's input side (px, multiple of 64, <= 1024 as trained): the frame is resized so its long side is this.
+    512 costs about a third of 1024's 4 s per frame here and keeps box-prompted IoU above 0.99 on simple shapes."""
+    detector_min_score: float = 0.3
+    """SSD detections below this score are not used as box prompts."""
+    grid_points: int = 4
+    """Point prompts on a grid_points x grid_points grid (0: boxes only) find what the detector does not; a point
+    inside an already accepted mask is skipped. Each costs a mask decoding (about 0.1 s at encoder_size 512)."""
+    min_predicted_iou: float = 0.8
+    """A point-prompted mask is kept when MobileSAM's own IoU estimate reaches this ..."""
+    min_stability: float = 0.85
+    """... and its stability (area at logit > +1 over area at logit > -1) reaches this."""
+    min_mask_fraction: float = 0.01
+    """Masks smaller than this share of the image are dropped."""
+    max_mask_fraction: float = 0.9
+    """Masks larger than this share of the image are dropped (a whole-view mask says nothing)."""
+    duplicate_iou: float = 0.7
+    """A mask overlapping an already kept (higher-scored) one by this IoU is a duplicate."""
+    max_masks: int = 12
+    """At most this many masks per frame (by score)."""
+    detector_weight: float = 0.5
+    """Share of a box-prompted mask's label distribution that comes from its detection (the rest from the classifier)."""
+    structure_from_geometry: bool = True
+    """Label a mask 'wall', 'floor' or 'ceiling' when its depth is one large plane that is vertical / horizontal
+    below / above the camera (depth and pose only): neither packaged model knows these classes."""
+    structure_min_extent: float = 0.5
+    """m: the plane must span this much (5-95 % range of its points) in both in-plane directions."""
+    structure_confidence: float = 0.9
+    """The probability the geometric rule puts on its structure label."""
+    min_label_mass: float = 0.05
+    """A mask whose distribution puts less than this on matched ScanNet200 labels is not proposed (nothing known)."""
+    crop_padding: float = 0.1
+    """Context around a mask's box, as a share of its size, in the classifier's crop (outside the mask: the crop's mean colour)."""
+    match_similarity: float = 0.75
+    """Replaces segment.match_similarity with this proposer: its mask features are label mixtures, so two views of
+    one object agree less than the sim detector's (whose 0.9 was tuned on it)."""
+    merge_similarity: float = 0.75
+    """Replaces segment.merge_similarity with this proposer."""
+    threads: int = 0
+    """torch threads for MobileSAM (0: torch's default)."""
+
+    def validate(self) -> None:
+        _require(self.encoder_size % 64 == 0 and 256 <= self.encoder_size <= 1024,
+                 "segment.packaged.encoder_size must be a multiple of 64 in [256, 1024]")
+        _require(0 <= self.detector_min_score <= 1, "segment.packaged.detector_min_score must be in [0, 1]")
+        _require(0 <= self.grid_points <= 32, "segment.packaged.grid_points must be in [0, 32]")
+        for name in ("min_predicted_iou", "min_stability", "duplicate_iou", "detector_weight", "min_label_mass"):
+            _require(0 <= getattr(self, name) <= 1, f"segment.packaged.{name} must be in [0, 1]")
+        _require(0 <= self.min_mask_fraction < self.max_mask_fraction <= 1,
+                 "segment.packaged needs 0 <= min_mask_fraction < max_mask_fraction <= 1")
+        _require(self.max_masks >= 1, "segment.packaged.max_masks must be at least 1")
+        _require(self.crop_padding >= 0, "segment.packaged.crop_padding must be non-negative")
+        for name in ("match_similarity", "merge_similarity"):
+            _require(-1 <= getattr(self, name) <= 1, f"segment.packaged.{name} must be in [-1, 1]")
+        _require(self.threads >= 0, "segment.packaged.threads must be non-negative")
+        _require(self.structure_min_extent > 0 and 0 < self.structure_confidence <= 1,
+                 "segment.packaged needs structure_min_extent > 0 and structure_confidence in (0, 1]")
+
+
+PROPOSERS = ("auto", "sim", "packaged", "clip")
+KEYFRAME_POLICIES = ("auto", "all", "motion")
+OBJECTNESS_CONTROLS = ("observed", "shuffled", "uniform")
+
+
+@dataclass(frozen=True)
 class SegmentConfig:
     """Online 3D instance segmentation: 2D proposals fused onto the surface points S (OVIR-3D style)."""
 
-    proposer: str = "sim"
-    """'sim' (simulated detector from the renderer's instance ids) or 'clip' (image backend with local weights)."""
+    proposer: str = "auto"
+    """'sim' (simulated detector from the renderer's instance ids and categories: fast, but it is given the ground
+    truth), 'packaged' (MobileSAM + COCO detector + ImageNet classifier on the RGB image, weights from PyPI packages),
+    'clip' (image backend with local open_clip weights), or 'auto': 'sim' on built-in scenes and on meshes with
+    instance labels, 'packaged' on replayed recordings and on meshes without labels."""
+    keyframes: str = "auto"
+    """Which frames are segmented: 'all', 'motion' (a frame whose camera is within keyframe_translation and
+    keyframe_rotation_deg of an earlier keyframe adds no view and is skipped), 'auto' ('all' for the sim detector,
+    'motion' for the image proposers, whose cost is seconds per frame)."""
+    keyframe_translation: float = 0.5
+    """m: a keyframe's camera is at least this far from every earlier keyframe's ..."""
+    keyframe_rotation_deg: float = 30.0
+    """... or looks at least this many degrees away from it (the viewing directions' angle)."""
+    max_keyframes: int = 4
+    """'motion': at most this many keyframes per iteration (0: no cap), spread evenly over the frames that add view,
+    so the segment stage's cost per iteration is bounded whatever the robots' speed (the others stay unsegmented
+    and a later iteration's frames may cover them)."""
+    objectness_control: str = "observed"
+    """'observed' (the paper's C^1 from what was seen); controls that cut C^1 from the observations while keeping
+    the labels: 'shuffled' permutes the iteration's C^1 values among the instances (same distribution, so O_rec keeps
+    its size), 'uniform' draws each C^1 from U(0, 1); both seeded by (control_seed, iteration)."""
+    control_seed: int = 0
+    """Seed of the objectness control's draws."""
     voxel_size: float = 0.05
     """Edge (m) of the grid that keys instance points: instances own voxels, so S may change between iterations."""
     projection: str = "surface"
@@ -548,9 +641,17 @@ class SegmentConfig:
     """The simulated detector."""
     clip: ClipProposerConfig = field(default_factory=ClipProposerConfig)
     """The image backend."""
+    packaged: PackagedProposerConfig = field(default_factory=PackagedProposerConfig)
+    """The packaged-model proposer."""
 
     def validate(self) -> None:
-        _require(self.proposer in ("sim", "clip"), f"segment.proposer must be 'sim' or 'clip', not {self.proposer!r}")
+        _require(self.proposer in PROPOSERS, f"segment.proposer must be one of {', '.join(PROPOSERS)}, not {self.proposer!r}")
+        _require(self.keyframes in KEYFRAME_POLICIES, f"segment.keyframes must be one of {', '.join(KEYFRAME_POLICIES)}, not {self.keyframes!r}")
+        _require(self.max_keyframes >= 0, "segment.max_keyframes must be non-negative (0: no cap)")
+        _require(self.keyframe_translation >= 0 and 0 <= self.keyframe_rotation_deg <= 180,
+                 "segment.keyframe_translation must be >= 0 and keyframe_rotation_deg in [0, 180]")
+        _require(self.objectness_control in OBJECTNESS_CONTROLS,
+                 f"segment.objectness_control must be one of {', '.join(OBJECTNESS_CONTROLS)}, not {self.objectness_control!r}")
         _require(0.005 <= self.voxel_size <= 0.5, "segment.voxel_size must be in [0.005, 0.5] m")
         _require(self.projection in ("surface", "nearest"), f"segment.projection must be 'surface' or 'nearest', not {self.projection!r}")
         _require(self.projection_radius > 0, "segment.projection_radius must be positive")
@@ -567,6 +668,7 @@ class SegmentConfig:
         _require(self.top_k >= 1, "segment.top_k must be at least 1")
         self.sim.validate()
         self.clip.validate()
+        self.packaged.validate()
 
 
 @dataclass(frozen=True)
@@ -826,7 +928,7 @@ class BsplineConfig:
     v_max: float = 0.5
     """Speed limit (m/s); the robot's own v_max applies when that is lower."""
     a_max: float = 0.5
-    """Acceleration limit (m/s^2)."""
+    """Acceleration limit (m/s^2); the robot's own a_max applies when that is lower."""
     sample_spacing: float = 0.05
     """Spacing (m) of the samples of the spline where the ESDF is read (penalty and collision check)."""
     lookahead: float = 1.5
@@ -835,10 +937,11 @@ class BsplineConfig:
     """L-BFGS-B iterations per spline (on the apartment, 30 and 120 give trajectories within 1 % in length and time)."""
     max_time_scale: float = 4.0
     """Time is reallocated (the leg slowed down) up to this factor until the velocity and acceleration limits hold."""
-    retime: bool = False
-    """Re-time the fitted spline by the fastest velocity profile along it (v_max, tangential and lateral a_max)
-    instead of the uniform stretch of its knots: faster robots (apartment path 97 -> 113 m in 600 views), not yet
-    better maps on the one seed tried (recall 0.77 -> 0.74), so off by default."""
+    retime: bool = True
+    """Time the fitted spline per segment (`scanfleet.stages.trajectories.speed_profile`: v_max, a_max over tangential
+    and centripetal acceleration together, at rest where L_exec ends, each leg slow enough for the turn to its task);
+    False: the old uniform stretch of the knots (slower, and a robot that waits at a task to finish turning stops
+    there at once), kept only to reproduce older runs."""
 
     def validate(self) -> None:
         _require(0.05 <= self.knot_spacing <= 2.0, "bspline.knot_spacing must be in [0.05, 2] m")
@@ -1060,6 +1163,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         "metrics.samples_per_m2": 200.0,
         "metrics.n_test_views": 20,
         "metrics.observable_station_spacing": 1.0,
+        # a 64 x 40 frame needs no 512 px MobileSAM input: a quarter of the encoder's cost, box prompts only
+        "segment.packaged.encoder_size": 256,
+        "segment.packaged.grid_points": 0,
     },
     "default": {},
     "paper": {

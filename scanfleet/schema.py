@@ -321,6 +321,35 @@ SEGMENT_STATE_INSTANCES = _schema(
     "segmentation state: one row per instance (restores SegmentState with segment_instance_voxels)",
 )
 
+SEGMENT_KEYFRAMES = _schema(
+    [
+        _f("robot", pa.int32()),
+        _f("frame_index", pa.int32()),
+        _f("time_ns", pa.int64(), "ns"),
+        _f("x", pa.float64(), "m", "world", "camera position"),
+        _f("y", pa.float64(), "m", "world"),
+        _f("z", pa.float64(), "m", "world"),
+        _f("dx", pa.float64(), "", "world", "unit viewing direction (camera +z)"),
+        _f("dy", pa.float64(), "", "world"),
+        _f("dz", pa.float64(), "", "world"),
+    ],
+    "segmentation state: every frame segmented so far (keyframes; a later frame near one of them in position and "
+    "viewing direction adds no view and is skipped)",
+)
+
+SEGMENT_REPORT = _schema(
+    [
+        _f("iteration", pa.int32()),
+        _f("proposer", pa.string(), doc="the proposer that ran ('sim', 'packaged', 'clip')"),
+        _f("frames", pa.int32(), doc="frames the iteration brought"),
+        _f("keyframes", pa.int32(), doc="frames segmented (the others added no view)"),
+        _f("proposals", pa.int32(), doc="2D proposals of the keyframes"),
+        _f("propose_s", pa.float64(), "s", doc="wall time of the proposer over the keyframes (differs between runs)"),
+        _f("seconds_per_keyframe", pa.float64(), "s", doc="propose_s / keyframes (0 without keyframes)"),
+    ],
+    "what the segment stage did in one iteration: frames, keyframes segmented, proposer time",
+)
+
 SURFACE_POINTS = _schema(
     [
         _f("x", pa.float32(), "m", "world"),
@@ -448,6 +477,32 @@ SURFACE_ELEMENT_VISITS = _schema(
     "MS3DSR planner state: how often each surface element's viewpoint was reached",
 )
 
+ROBOT_ACTIVITY = _schema(
+    [
+        _f("iteration", pa.int32()),
+        _f("robot", pa.int32(), doc="robot index, 0-based"),
+        _f("mode", pa.string(), doc="'exploration' or 'reconstruction' (assign_modes), 'pooled' when modes are off"),
+        _f("exp_tasks_assigned", pa.int32(), "tasks", doc="exploration tasks the robot was given"),
+        _f("rec_tasks_assigned", pa.int32(), "tasks", doc="reconstruction tasks the robot was given"),
+        _f("exp_tasks_reached", pa.int32(), "tasks", doc="exploration tasks its executed path reached"),
+        _f("rec_tasks_reached", pa.int32(), "tasks", doc="reconstruction tasks its executed path reached"),
+        _f("rec_tasks_unreachable", pa.int32(), "tasks", doc="reconstruction tasks dropped from its tour as unreachable"),
+        _f("rec_tasks_not_reached", pa.int32(), "tasks", doc="reconstruction tasks in its tour left for a later iteration (past L_exec)"),
+        _f("rec_tasks_generated", pa.int32(), "tasks", doc="reconstruction tasks generated this iteration (whole fleet)"),
+        _f("rec_tasks_unassigned", pa.int32(), "tasks", doc="of those, given to no robot (whole fleet)"),
+        _f("idle", pa.bool_(), doc="no task given and no motion this iteration"),
+        _f("duration_s", pa.float64(), "s", doc="time of this iteration's motion"),
+        _f("moving_s", pa.float64(), "s", doc="time the robot's position changed"),
+        _f("turning_s", pa.float64(), "s", doc="time it stood still while yaw or pitch turned"),
+        _f("length_m", pa.float64(), "m", doc="distance driven"),
+        _f("mean_speed", pa.float64(), "m/s", doc="length_m / duration_s (0 when still)"),
+        _f("max_speed", pa.float64(), "m/s", doc="largest speed between consecutive trajectory rows"),
+        _f("max_acceleration", pa.float64(), "m/s^2", doc="largest |dv/dt| between consecutive row intervals (divided differences)"),
+        _f("views", pa.int32(), "views", doc="views planned along its trajectory (the run's view budget may keep fewer)"),
+    ],
+    "what each robot did in each iteration: mode, tasks taken and reached, time moving vs turning, speeds (final/robot_activity)",
+)
+
 ARTIFACTS: dict[str, pa.Schema] = {
     "frames": FRAMES,
     "viewpoints": VIEWPOINTS,
@@ -471,6 +526,8 @@ ARTIFACTS: dict[str, pa.Schema] = {
     "segment_rec_instances": SEGMENT_REC_INSTANCES,
     "segment_instance_voxels": SEGMENT_INSTANCE_VOXELS,
     "segment_state_instances": SEGMENT_STATE_INSTANCES,
+    "segment_keyframes": SEGMENT_KEYFRAMES,
+    "segment_report": SEGMENT_REPORT,
     "surface_points": SURFACE_POINTS,
     "gaussians": GAUSSIANS,
     "occupied_voxels": OCCUPIED_VOXELS,
@@ -480,6 +537,7 @@ ARTIFACTS: dict[str, pa.Schema] = {
     "modes": MODES,
     "surface_elements": SURFACE_ELEMENTS,
     "surface_element_visits": SURFACE_ELEMENT_VISITS,
+    "robot_activity": ROBOT_ACTIVITY,
 }
 
 

@@ -17,9 +17,9 @@ LAYERS = {
              "scanfleet.variants", "scanfleet.schema", "scanfleet.frames", "scanfleet.limits",
              "scanfleet.determinism"),
     "store": ("scanfleet.store",),
-    "stages": ("scanfleet.stages",),
+    "stages": ("scanfleet.stages", "scanfleet.models"),  # models: the packaged perception models the proposers run
     "sources": ("scanfleet.datasets",),
-    "metrics": ("scanfleet.metrics", "scanfleet.segment_metrics", "scanfleet.plots"),
+    "metrics": ("scanfleet.metrics", "scanfleet.segment_metrics", "scanfleet.plots", "scanfleet.activity"),
     "evaluation": ("scanfleet.evaluation",),
     "run": ("scanfleet.run",),
     "flows": ("scanfleet.flows", "scanfleet.inspect", "scanfleet.viewer"),

@@ -12,10 +12,10 @@ from scanfleet.configure import build_config
 from scanfleet.errors import ConfigError
 from scanfleet.run.planning import SurfaceInputs, plan_iteration
 from scanfleet.stages.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
-from scanfleet.variants import BASELINES, DEFAULT_VARIANT, VARIANTS, get_variant, variant_overrides
+from scanfleet.variants import BASELINES, CONTROLS, DEFAULT_VARIANT, VARIANTS, get_variant, variant_overrides
 
 RES = 0.1
-ABLATION = {n: v for n, v in VARIANTS.items() if n not in BASELINES}
+ABLATION = {n: v for n, v in VARIANTS.items() if n not in BASELINES and n not in CONTROLS}
 
 
 def column(key: str, names=ABLATION) -> list:
@@ -30,16 +30,16 @@ def test_the_six_variants_and_what_each_composes():
     assert column("cluster.method") == ["plain"] * 4 + ["improved_kmeans"] * 2
     assert column("improved_kmeans.capacity_model") == ["improved"] * 4 + ["dong", "improved"]  # Dong's model, stated once
     assert set(column("tasks.source")) == {"frontiers"}
-    # the B-spline goes with the full method; V1-V5 keep the smoothed grid path (measured better on apartment)
-    assert column("paths.trajectory_backend") == ["polyline"] * 5 + ["bspline"]
+    # one motion model for every method (issue 15): the variants differ in planning only
+    assert column("paths.trajectory_backend") == ["bspline"] * 6
     assert all(v.description and v.name == k for k, v in VARIANTS.items())
 
 
 def test_the_two_baselines_are_variants_of_their_own():
-    assert list(VARIANTS)[6:] == list(BASELINES) == ["ACAMS", "MS3DSR"]
+    assert list(VARIANTS)[6:8] == list(BASELINES) == ["ACAMS", "MS3DSR"]
     keys = ("tasks.source", "recon_tasks.source", "cluster.method", "modes.enabled", "paths.trajectory_backend")
-    assert [VARIANTS["ACAMS"].values[k] for k in keys] == ["frontiers", "incompleteness", "acams", False, "polyline"]
-    assert [VARIANTS["MS3DSR"].values[k] for k in keys] == ["surface_elements", "none", "ms3dsr", False, "polyline"]
+    assert [VARIANTS["ACAMS"].values[k] for k in keys] == ["frontiers", "incompleteness", "acams", False, "bspline"]
+    assert [VARIANTS["MS3DSR"].values[k] for k in keys] == ["surface_elements", "none", "ms3dsr", False, "bspline"]
     assert all("re-implementation" in VARIANTS[n].description for n in BASELINES)
     assert get_variant("acams") is VARIANTS["ACAMS"]
 
@@ -159,3 +159,11 @@ def test_a_run_stored_before_variants_were_fields_resumes_as_its_variant():
     assert config.recon_tasks.source == "none"  # V1 made no reconstruction tasks, whatever the dead field said
     current = build_config("smoke", overrides={"variant": "V1", "recon_tasks.source": "surface"})
     assert stored_config(current.to_dict()) == current  # a run stored now reads back as it is
+
+
+def test_the_control_is_v6_with_objectness_cut_from_the_observations():
+    assert list(VARIANTS)[8:] == list(CONTROLS) == ["V6-CONTROL"]
+    control, v6 = VARIANTS["V6-CONTROL"].values, VARIANTS["V6"].values
+    assert {k for k in control if control[k] != v6[k]} == {"segment.objectness_control"}
+    assert control["segment.objectness_control"] == "shuffled" and set(column("segment.objectness_control")) == {"observed"}
+    assert build_config("smoke", overrides={"variant": "v6-control"}).segment.objectness_control == "shuffled"

@@ -8,7 +8,7 @@ may grow and change between iterations.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -25,8 +25,8 @@ from scanfleet.schema import make_table, table_metadata
 from scanfleet.segment_metrics import gt_point_instances, instance_metrics, object_sizes
 from scanfleet.stages.ingest import ingest
 from scanfleet.stages.occupancy import update_occupancy
-from scanfleet.stages.proposals import categories_from_instances_table, make_proposer, propose_frames
-from scanfleet.stages.segment import SegmentState, point_instance_array, save_instance_topdown, segment
+from scanfleet.stages.proposals import categories_from_instances_table, make_proposer, resolve_proposer
+from scanfleet.stages.segment import SegmentState, point_instance_array, save_instance_topdown, segment_frames
 from scanfleet.stages.tsdf import update_tsdf
 from scanfleet.stages.vocabulary import load_vocabulary
 from scanfleet.store import StageOutputs, sha256_bytes, table_to_parquet_bytes
@@ -76,12 +76,21 @@ class SemanticState:
     key: str = ""
     vocab: Any = None
     proposer: Any = None
+    proposer_name: str = ""
+
+
+def _scene_categories(ctx: RunContext) -> dict:
+    return categories_from_instances_table(ctx.scene.instances_table()) if ctx.scene is not None else {}
+
+
+def _proposer_name(ctx: RunContext) -> str:
+    replay = ctx.config.capture.source == "replay"
+    return resolve_proposer(ctx.config.segment, bool(_scene_categories(ctx)) and not replay, replay)
 
 
 def segmentation_available(ctx: RunContext) -> bool:
-    """The simulated detector needs the scene's instance ids; a real recording needs the clip backend's weights."""
-    cfg = ctx.config.segment
-    return cfg.proposer == "clip" or (ctx.scene is not None and ctx.config.capture.source != "replay")
+    """The simulated detector needs the scene's instance ids (not on replays); the image proposers need an RGB frame only."""
+    return _proposer_name(ctx) != "sim" or (ctx.scene is not None and ctx.config.capture.source != "replay")
 
 
 def voxel_centres(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -100,8 +109,9 @@ def tsdf_surface_points(maps: MapState, voxel: float) -> np.ndarray:
 def _ensure_semantics(ctx: RunContext, sem: SemanticState) -> None:
     if sem.vocab is None:
         sem.vocab = load_vocabulary()
-        category_of = categories_from_instances_table(ctx.scene.instances_table()) if ctx.scene is not None else None
-        sem.proposer = make_proposer(ctx.config.segment, sem.vocab, category_of)
+        sem.proposer_name = _proposer_name(ctx)
+        cfg = replace(ctx.config.segment, proposer=sem.proposer_name)
+        sem.proposer = make_proposer(cfg, sem.vocab, _scene_categories(ctx) if sem.proposer_name == "sim" else None)
 
 
 def segment_stage(ctx: RunContext, iteration: int, ingested: StageOutputs, fused: StageOutputs, maps: MapState, sem: SemanticState,
@@ -119,7 +129,8 @@ def segment_stage(ctx: RunContext, iteration: int, ingested: StageOutputs, fused
         if sem.key != previous_key:
             if previous_key and iteration > 0:
                 prev = ctx.store.outputs(iteration - 1, "segment")
-                sem.state = SegmentState.from_tables(prev.table("segment_state_instances"), prev.table("segment_instance_voxels"))
+                sem.state = SegmentState.from_tables(prev.table("segment_state_instances"), prev.table("segment_instance_voxels"),
+                                                     prev.table("segment_keyframes") if "segment_keyframes" in prev.hashes else None)
             else:
                 sem.state = None
         if gaussians is not None:
@@ -129,8 +140,7 @@ def segment_stage(ctx: RunContext, iteration: int, ingested: StageOutputs, fused
             ensure_maps(ctx, maps, iteration, fused.key)
             surface, source = tsdf_surface_points(maps, cfg.voxel_size), "tsdf"
         frames = ingested.value if ingested.value is not None else table_to_frames(ingested.table("frames"))
-        proposals = propose_frames(sem.proposer, frames)
-        sem.state, tables = segment(sem.state, surface, frames, proposals, sem.vocab, cfg, iteration)
+        sem.state, tables = segment_frames(sem.state, surface, frames, sem.proposer, sem.vocab, cfg, iteration, sem.proposer_name)
         tables["surface_points"] = make_table("surface_points", {"x": surface[:, 0], "y": surface[:, 1], "z": surface[:, 2]},
                                               {"source": source, "voxel_size": repr(cfg.voxel_size)})
         return tables, None

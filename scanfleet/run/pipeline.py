@@ -23,10 +23,12 @@ from typing import Any, Callable, Protocol
 import numpy as np
 import open3d as o3d
 import pyarrow as pa
+import pyarrow.parquet as pq
 from tqdm.auto import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
 from scanfleet import __version__
+from scanfleet.activity import activity_metrics, robot_activity, save_activity_plot, stored_activity_inputs
 from scanfleet.config import RunConfig
 from scanfleet.configure import stored_config
 from scanfleet.errors import StoreError
@@ -302,7 +304,8 @@ def run_reconstruction(config: RunConfig, out_dir: str | Path = "runs", run_id: 
     state = _RunState(new_maps(ctx), segmenting=segmentation_available(ctx),
                       planning=config.capture.source in ("planner", "replay"), autonomous=config.capture.source == "planner")
     if not state.segmenting:
-        log.info("no segmentation: the simulated detector needs a scene and segment.proposer='clip' needs weights")
+        log.info("no segmentation: the simulated detector needs a scene's instance labels (segment.proposer='packaged' "
+                 "segments RGB frames)")
     state.robots = initial_robots(ctx) if state.planning else None
     iteration = 0
     bar = tqdm(desc=f"run {store.run_id}", unit="iter", disable=not progress)
@@ -401,6 +404,7 @@ def finalize_run(ctx: RunContext, maps: MapState, views: int, iterations: int) -
         metrics += _gaussian_products(ctx, iterations - 1)
     if ctx.scene is not None and cfg.capture.source in ("planner", "sweep", "trajectory"):
         metrics += _coverage_over_time(ctx, iterations)
+    metrics += _robot_activity(ctx, iterations)  # after the coverage, which its picture shows
     table = metrics_table(metrics)
     ctx.store.write_final_table("metrics", table)
     save_occupancy_topdown(maps.occupancy, ctx.store.final_dir / "occupancy_topdown.png", camera_height=cfg.robot.camera_height)
@@ -446,6 +450,18 @@ def _planning_metrics(ctx: RunContext, iterations: int) -> list:
         metrics.append(Metric("path_length_m", float(lengths.sum()), "m", "path length of all robots (P.L.)"))
         metrics += [Metric(f"path_length_robot{r}_m", float(v), "m", f"path length of robot {r}") for r, v in enumerate(lengths)]
     return metrics
+
+
+def _robot_activity(ctx: RunContext, iterations: int) -> list:
+    """final/robot_activity.parquet and .png (what each robot did per iteration) and its speed metrics; planner runs only."""
+    if ctx.config.capture.source != "planner" or not iterations:
+        return []
+    activity = robot_activity(stored_activity_inputs(ctx.store.outputs, range(iterations)), ctx.config.robots)
+    ctx.store.write_final_table("robot_activity", activity)
+    coverage_path = ctx.store.final_dir / "coverage.parquet"
+    coverage_table = pq.read_table(coverage_path) if coverage_path.is_file() else None
+    save_activity_plot(activity, ctx.store.final_dir / "robot_activity.png", coverage_table, title=ctx.store.run_id)
+    return activity_metrics(activity)
 
 
 def _coverage_over_time(ctx: RunContext, iterations: int) -> list:
