@@ -1,25 +1,22 @@
-"""Forward + backward timing of the Gaussian rasterizer (torch backend, dense reference, gsplat where CUDA exists).
+"""Forward + backward timing of the Gaussian rasterizer: compiled CPU backend vs the PyTorch one, same run.
 
 Run:  .venv/bin/python bench/bench_rasterizer.py [--repeats 5] [--threads 2] [--quick]
 
 Scene: Gaussians scattered on three planes in front of the camera (a back wall at 3 m, a floor, a
 slanted box face at 1.5-2 m), scales 1-3 cm, opacities 0.3-1, random colours; 60 degree horizontal
-field of view. Each figure is the median of --repeats runs of rasterize + loss.backward().
+field of view. Each figure is the median of --repeats runs of rasterize + loss.backward(); the two
+backends are timed in alternation (cpp, torch, cpp, torch, ...) so that load from other processes on a
+shared machine hits both alike, and "cpp / torch" is the ratio of their pairs/s (> 1: cpp faster).
 
 Pair counts, stated honestly:
-- "evaluated": (pixel, Gaussian) pairs the torch backend actually computes: for every chunk it
-  processes, pixels of the tile x Gaussians in the chunk (padding slots included), i.e. pixels x
-  Gaussians whose alpha >= 1/255 ellipse overlaps the pixel's tile, up to the point where every pixel
-  of the tile has terminated.
-- "alpha>=1/255": pairs whose alpha is at least 1/255 with no early termination (what a
-  per-pixel pair list without termination, like the NOTES.md prototype, composites); computed once with
-  the dense reference where it fits, else with the torch backend and termination switched off.
-- "composited": pairs that actually enter the compositing (alpha >= 1/255, before termination).
+- "alpha>=1/255": (pixel, Gaussian) pairs whose alpha is at least 1/255 with no early termination
+  (what a per-pixel pair list without termination composites); computed once per scene. Throughput
+  ("M pairs/s") is these pairs per second of forward + backward, for either backend alike.
+- "evaluated": pairs the torch backend actually computes (pixels of a tile x Gaussians of its chunks,
+  padding included, up to the point where every pixel of the tile has terminated).
 "autograd" is the same tiled image model differentiated by plain autograd (no custom backward, no chunks,
-no early exit), to show what the hand-written backward buys.
-Times are medians ("best" = fastest run; on a shared machine the median can be far off).
-Throughput is given as alpha>=1/255 pairs per second of forward+backward (comparable to the NOTES.md
-prototype's 1.5 M pairs/s) and as evaluated pairs per second.
+no early exit), to show what the torch backend's hand-written backward buys; "dense" is the
+every-pixel-every-Gaussian reference where it fits in memory.
 """
 
 from __future__ import annotations
@@ -33,6 +30,7 @@ import time
 
 import torch
 
+from scanfleet.stages.gaussians.native import native_available
 from scanfleet.stages.gaussians.rasterize import rasterize
 from scanfleet.stages.gaussians.reference import rasterize_dense
 
@@ -143,6 +141,25 @@ def rasterize_tiles_autograd(means, quats, scales, opacities, colors, viewmat, K
     return rgb_depth[..., :3], depth, alpha_img
 
 
+def time_alternating(renders: dict, params, repeats: int) -> dict[str, tuple[float, float]]:
+    """{name: (median, best) seconds} of each render's forward + backward, the renders timed in turn each repeat."""
+    times = {name: [] for name in renders}
+    for _ in range(repeats + 1):
+        for name, render in renders.items():
+            times[name].append(_one_run(render, params))
+    return {name: (statistics.median(t[1:]), min(t[1:])) for name, t in times.items()}  # the first run warms up
+
+
+def _one_run(render, params) -> float:
+    """Seconds of one render() + backward of loss = sum(rgb) + 0.1 sum(depth) + sum(alpha)."""
+    for p in params:
+        p.grad = None
+    t0 = time.perf_counter()
+    rgb, depth, alpha = render()[:3]
+    (rgb.sum() + 0.1 * depth.sum() + alpha.sum()).backward()
+    return time.perf_counter() - t0
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
@@ -151,18 +168,21 @@ def main():
     parser.add_argument("--tile-size", type=int, default=8)
     parser.add_argument("--chunk-size", type=int, default=32)
     parser.add_argument("--tile-group", type=int, default=None)
+    parser.add_argument("--no-reference", action="store_true", help="skip the autograd and dense columns")
     parser.add_argument("--dense-limit-gb", type=float, default=4.0, help="skip the dense reference above this estimate")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     torch.set_num_threads(args.threads)
-    log.info("torch %s, %d threads, repeats %d", torch.__version__, torch.get_num_threads(), args.repeats)
+    have_cpp = native_available()
+    log.info("torch %s, %d threads, repeats %d, compiled backend: %s", torch.__version__, torch.get_num_threads(), args.repeats,
+             "built" if have_cpp else "NOT BUILT (python -m scanfleet.stages.gaussians.build)")
     # (width, height, N); the first row is small enough for the dense reference to fit in memory.
     configs = [(160, 120, 2_000), (160, 120, 10_000)]
     if not args.quick:
         configs += [(160, 120, 50_000), (320, 240, 10_000), (320, 240, 50_000)]
     opts = dict(tile_size=args.tile_size, chunk_size=args.chunk_size, tile_group=args.tile_group)
-    header = (f"{'image':>8} {'N':>6} | {'torch ms':>9} {'best':>6} | {'autograd':>8} | {'dense ms':>9} {'ratio':>6} | {'alpha>=1/255':>12} "
-              f"{'evaluated':>10} {'composited':>10} | {'M sig/s':>8} {'M eval/s':>8} | {'gsplat ms':>9}")
+    header = (f"{'image':>8} {'N':>6} | {'cpp ms':>7} {'torch ms':>9} | {'M pairs/s cpp':>13} {'torch':>6} | {'cpp / torch':>11} | "
+              f"{'autograd':>8} {'dense ms':>9} | {'alpha>=1/255':>12} {'evaluated':>10} | {'gsplat ms':>9}")
     log.info(header)
     log.info("-" * len(header))
     for width, height, n in configs:
@@ -173,15 +193,27 @@ def main():
         with torch.no_grad():
             info = rasterize(*params, viewmat, K, width, height, backend="torch", collect_stats=True, **opts)[3]
         sig = significant_pairs(params, viewmat, K, width, height)
-        t_torch, best_torch = time_fwd_bwd(lambda: rasterize(*params, viewmat, K, width, height, backend="torch", **opts), params, args.repeats)
-        t_auto, _ = time_fwd_bwd(lambda: rasterize_tiles_autograd(*params, viewmat, K, width, height, args.tile_size), params,
-                              max(1, args.repeats // 2))
-        dense_bytes = DENSE_BYTES_PER_PAIR * width * height * n
-        if dense_bytes <= args.dense_limit_gb * 1024**3:
-            t_dense, _ = time_fwd_bwd(lambda: rasterize_dense(*params, viewmat, K, width, height), params, 1)
-            dense_txt = f"{t_dense * 1e3:9.1f} {t_dense / t_torch:6.1f}"
+        renders = {"torch": lambda: rasterize(*params, viewmat, K, width, height, backend="torch", **opts)}
+        if have_cpp:
+            renders = {"cpp": lambda: rasterize(*params, viewmat, K, width, height, backend="cpp", tile_size=args.tile_size),
+                       **renders}
+        timed = time_alternating(renders, params, args.repeats)
+        t_torch = timed["torch"][0]
+        if have_cpp:
+            t_cpp = timed["cpp"][0]
+            cpp_txt = f"{t_cpp * 1e3:7.1f} {t_torch * 1e3:9.1f} | {sig / t_cpp / 1e6:13.1f} {sig / t_torch / 1e6:6.1f} | {t_torch / t_cpp:10.1f}x"
         else:
-            dense_txt = f"{'> %.0f GB' % (dense_bytes / 1024**3):>9} {'-':>6}"
+            cpp_txt = f"{'-':>7} {t_torch * 1e3:9.1f} | {'-':>13} {sig / t_torch / 1e6:6.1f} | {'-':>11}"
+        ref_txt = f"{'-':>8} {'-':>9}"
+        if not args.no_reference:
+            t_auto = statistics.median(_one_run(lambda: rasterize_tiles_autograd(*params, viewmat, K, width, height, args.tile_size),
+                                                params) for _ in range(max(1, args.repeats // 2)))
+            dense_bytes = DENSE_BYTES_PER_PAIR * width * height * n
+            if dense_bytes <= args.dense_limit_gb * 1024**3:
+                t_dense = _one_run(lambda: rasterize_dense(*params, viewmat, K, width, height), params)
+                ref_txt = f"{t_auto * 1e3:8.1f} {t_dense * 1e3:9.1f}"
+            else:
+                ref_txt = f"{t_auto * 1e3:8.1f} {'> %.0f GB' % (dense_bytes / 1024**3):>9}"
         gs_txt = f"{'no CUDA':>9}"
         if torch.cuda.is_available() and rz.gsplat_available():
             cuda_params = [p.detach().cuda().requires_grad_(True) for p in params]
@@ -189,10 +221,7 @@ def main():
             t_gs, _ = time_fwd_bwd(lambda: rasterize(*cuda_params, vm_c, K_c, width, height, backend="gsplat"), cuda_params,
                                 args.repeats, sync=torch.cuda.synchronize)
             gs_txt = f"{t_gs * 1e3:9.2f}"
-        log.info(
-            f"{width}x{height:<4} {n:>6} | {t_torch * 1e3:9.1f} {best_torch * 1e3:6.1f} | {t_auto * 1e3:8.1f} | {dense_txt} | {sig:>12,} {info['evaluated_pairs']:>10,} "
-            f"{info['composited_pairs']:>10,} | {sig / t_torch / 1e6:8.2f} {info['evaluated_pairs'] / t_torch / 1e6:8.2f} | {gs_txt}"
-        )
+        log.info(f"{width}x{height:<4} {n:>6} | {cpp_txt} | {ref_txt} | {sig:>12,} {info['evaluated_pairs']:>10,} | {gs_txt}")
     if not torch.cuda.is_available():
         log.info("gsplat column: no CUDA device here, gsplat not timed")
     log.info("dense column '> X GB': skipped, the naive reference would need about X GB (%d bytes per pixel x Gaussian)",

@@ -19,3 +19,7 @@ class StoreError(ScanfleetError):
 
 class ResourceLimitError(ScanfleetError):
     """A configured cap (Gaussians, map memory, views) was reached."""
+
+
+class NativeBuildError(ScanfleetError):
+    """The compiled CPU rasterizer could not be built (no C++ compiler, or the compiler failed)."""

@@ -36,6 +36,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from scanfleet.stages.gaussians import native
 from scanfleet.stages.gaussians.sh import MAX_SH_DEGREE, evaluate_sh, num_sh_bases
 
 log = logging.getLogger(__name__)
@@ -44,7 +45,7 @@ ALPHA_THRESHOLD = 1.0 / 255.0  # pairs below this alpha are skipped
 MAX_ALPHA = 0.999  # per-pair alpha clamp
 TRANSMITTANCE_EPS = 1e-4  # a pixel stops before its transmittance would reach this
 EPS2D = 0.3  # px^2 added to the projected covariance (low-pass filter)
-BACKENDS = ("auto", "torch", "gsplat")
+BACKENDS = ("auto", "cpp", "torch", "gsplat")
 
 _DUMMY_LOG_OPACITY = -1.0e4  # padding slots: their log alpha is clamped to _MIN_LOG_ALPHA, below the threshold
 _MIN_LOG_ALPHA = -12.0  # log alpha is clamped here before exp (exp(-12) = 6e-6 < 1/255: no change in output)
@@ -725,6 +726,17 @@ def _rasterize_gsplat(means, quats, scales, opacities, colors, sh_degree, viewma
 # --------------------------------------------------------------------------------------------------
 
 
+def _auto_backend(means: torch.Tensor, tile_size: int) -> str:
+    """gsplat for CUDA tensors when it imports; on the CPU the compiled backend when built, else PyTorch (one warning)."""
+    if means.is_cuda:
+        return "gsplat" if gsplat_available() else "torch"
+    if means.dtype in (torch.float32, torch.float64) and tile_size in native.NATIVE_TILE_SIZES:
+        if native.native_available():
+            return "cpp"
+        native.warn_missing_once()
+    return "torch"
+
+
 def rasterize(
     means: torch.Tensor,
     quats: torch.Tensor,
@@ -760,14 +772,15 @@ def rasterize(
         K: (3, 3) intrinsics in pixels (not differentiated).
         width, height: image size in pixels.
         near, far: camera-z clipping planes in metres; Gaussians with centre z outside (near, far) are culled.
-        backend: "torch" (pure PyTorch, CPU or GPU), "gsplat" (CUDA + gsplat), or "auto" (gsplat when it
-            imports and the tensors are on CUDA, else torch).
+        backend: "cpp" (the compiled CPU backend, native.py; built by `make setup`), "torch" (pure PyTorch, CPU
+            or GPU, the reference), "gsplat" (CUDA + gsplat), or "auto" (gsplat when it imports and the tensors
+            are on CUDA; on the CPU cpp when it is built, else torch after one warning).
         background: optional (3,) colour composited behind the Gaussians (rgb += T_final * background).
         sh_degree: None for RGB colours, else 0..3.
-        tile_size, chunk_size, tile_group: torch backend tiling: tile side in pixels, Gaussians per compositing
-            chunk, tiles per batched chunk.
-        max_gaussians_per_tile: torch backend budget: the nearest this many Gaussians of each tile are kept.
-        exact_tile_test: torch backend: drop (tile, Gaussian) pairs whose alpha >= 1/255 ellipse misses the tile.
+        tile_size, chunk_size, tile_group: tiling: tile side in pixels (cpp: 8 or 16); torch backend only:
+            Gaussians per compositing chunk, tiles per batched chunk.
+        max_gaussians_per_tile: torch and cpp budget: the nearest this many Gaussians of each tile are kept.
+        exact_tile_test: torch and cpp: drop (tile, Gaussian) pairs whose alpha >= 1/255 ellipse misses the tile.
         collect_stats: torch backend: count evaluated / composited pairs in info (costs a little).
 
     Returns:
@@ -790,7 +803,7 @@ def rasterize(
     if tile_size < 1 or chunk_size < 1 or (tile_group is not None and tile_group < 1):
         raise ValueError("tile_size, chunk_size and tile_group must be >= 1")
     if backend == "auto":
-        backend = "gsplat" if means.is_cuda and gsplat_available() else "torch"
+        backend = _auto_backend(means, tile_size)
     if backend == "gsplat":
         if not means.is_cuda:
             raise ValueError("backend='gsplat' needs CUDA tensors; use backend='torch' on the CPU")
@@ -808,6 +821,12 @@ def rasterize(
                 "means2d": means.new_zeros(0, 2), "depths": means.new_zeros(0), "accumulated_depth": zeros,
                 "tile_pairs": 0, "bbox_pairs": 0, "dropped_pairs": 0}
         return rgb, zeros, zeros.clone(), info
+    if backend == "cpp":
+        if not native.native_available():
+            raise ValueError("backend='cpp' requested but the compiled rasterizer is not built: run "
+                             "`python -m scanfleet.stages.gaussians.build` (or `make setup`)")
+        return native.rasterize_native(means, quats, scales, opacities, colors, sh_degree, viewmat, K, width, height, near,
+                                       far, background, tile_size, max_gaussians_per_tile, exact_tile_test)
     if backend == "gsplat":
         return _rasterize_gsplat(means, quats, scales, opacities, colors, sh_degree, viewmat, K, width, height, near, far, background)
     return _rasterize_torch(means, quats, scales, opacities, colors, sh_degree, viewmat, K, width, height, near, far, background,
