@@ -22,18 +22,33 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e ".[test,dask]" $(QUIET_PIP)
 	@touch $(STAMP)
 
-setup: $(STAMP)
+# The compiled CPU rasterizer (3DGS): plain C++/OpenMP built in place after the install (no pip build isolation,
+# no torch headers; see scanfleet/stages/gaussians/build.py). Without a compiler the 3DGS stages still run on
+# the slower PyTorch rasterizer, with a warning.
+NATIVE_SRC := scanfleet/stages/gaussians/native/tile_raster.cpp
+NATIVE_STAMP := $(VENV)/.native-built
 
-run: $(STAMP)
+$(NATIVE_STAMP): $(STAMP) $(NATIVE_SRC)
+	@if ! command -v g++ >/dev/null && ! command -v c++ >/dev/null; then \
+	  echo "installing Debian's g++ (the compiled CPU rasterizer needs it)"; \
+	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && apt-get install -y -qq g++ >/dev/null; \
+	  elif command -v sudo >/dev/null; then sudo apt-get update -qq && sudo apt-get install -y -qq g++ >/dev/null; \
+	  else echo "no C++ compiler and no root: install Debian's g++ for the compiled rasterizer"; fi; fi
+	@if $(PY) -m scanfleet.stages.gaussians.build; then touch $@; \
+	else echo "warning: the compiled rasterizer did not build; 3DGS falls back to the PyTorch backend"; fi
+
+setup: $(STAMP) $(NATIVE_STAMP)
+
+run: $(STAMP) $(NATIVE_STAMP)
 	$(VENV)/bin/scanfleet run --scene apartment --robots 4
 
-test: $(STAMP)
+test: $(STAMP) $(NATIVE_STAMP)
 	$(PY) -m pytest -q -m "not slow"
 
-test-all: $(STAMP)
+test-all: $(STAMP) $(NATIVE_STAMP)
 	$(PY) -m pytest -q
 
-bench: $(STAMP)
+bench: $(STAMP) $(NATIVE_STAMP)
 	for script in bench/bench_*.py; do echo "== $$script"; $(PY) $$script; done
 
 clean:

@@ -620,7 +620,7 @@ class GaussianUpdateConfig:
     far: float = 12.0
     """Far plane of the training renders, metres; measured depth beyond it is ignored."""
     backend: str = "auto"
-    """Rasterizer backend: auto, torch or gsplat."""
+    """Rasterizer backend: auto (gsplat on CUDA, else the compiled CPU one when built, else torch), cpp, torch or gsplat."""
     seed: int = 0
     """Random seed of keyframe sampling and seed subsampling."""
     enabled: bool = True
@@ -635,7 +635,7 @@ class GaussianUpdateConfig:
         _require(0 <= self.new_frame_share <= 1, "gaussians.new_frame_share must be in [0, 1]")
         _require(self.seed_pixel_stride >= 1 and self.image_downscale >= 1, "gaussians.seed_pixel_stride and image_downscale must be >= 1")
         _require(0 < self.near < self.far, "gaussians needs 0 < near < far")
-        _require(self.backend in ("auto", "torch", "gsplat"), "gaussians.backend must be auto, torch or gsplat")
+        _require(self.backend in ("auto", "cpp", "torch", "gsplat"), "gaussians.backend must be auto, cpp, torch or gsplat")
         _require(self.threads >= 1, "gaussians.threads must be at least 1")
 
 

@@ -19,7 +19,6 @@ from dataclasses import dataclass
 
 import torch
 
-from scanfleet.stages.gaussians import build as native_build
 from scanfleet.stages.gaussians.sh import evaluate_sh
 
 log = logging.getLogger(__name__)
@@ -56,6 +55,9 @@ def load_library() -> ctypes.CDLL | None:
     global _library, _load_failed
     if _library is not None or _load_failed:
         return _library
+    # imported here, not at module level, so that `python -m scanfleet.stages.gaussians.build` runs cleanly
+    from scanfleet.stages.gaussians import build as native_build
+
     with _lock:
         if _library is None and not _load_failed:
             path = native_build.find_library()

@@ -7,6 +7,7 @@ import math
 import pytest
 import torch
 
+from scanfleet.stages.gaussians.native import native_available
 from scanfleet.stages.gaussians.rasterize import gsplat_available, rasterize
 from scanfleet.stages.gaussians.reference import rasterize_dense
 
@@ -166,10 +167,11 @@ def test_input_checks_raise_value_error():
             rasterize(*params, viewmat, K, WIDTH, HEIGHT, backend="gsplat")
 
 
-def test_auto_backend_is_torch_on_cpu():
+def test_auto_backend_on_cpu_is_the_compiled_one_when_built_else_torch():
     params = _scene(n=4, dtype=torch.float32)
     viewmat, K = _camera(torch.float32)
-    assert rasterize(*params, viewmat, K, WIDTH, HEIGHT, backend="auto")[3]["backend"] == "torch"
+    expected = "cpp" if native_available() else "torch"
+    assert rasterize(*params, viewmat, K, WIDTH, HEIGHT, backend="auto")[3]["backend"] == expected
 
 
 def test_tile_budget_keeps_nearest():
