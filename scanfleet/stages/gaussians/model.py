@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from scanfleet.stages.gaussians.native import cull_frustum
 from scanfleet.stages.gaussians.rasterize import rasterize
 from scanfleet.stages.gaussians.sh import SH_C0, num_sh_bases, rgb_to_sh_dc
 
@@ -111,13 +112,47 @@ class GaussianMap:
         """(N, K, 3) all SH coefficients."""
         return torch.cat([self.sh_dc[:, None, :], self.sh_rest], dim=1)
 
+    def activated(self, ids: torch.Tensor | None = None):
+        """(means, quats, scales, opacities, SH (n, K, 3)) of the Gaussians ids (all when None), differentiable."""
+        take = (lambda t: t) if ids is None else (lambda t: t.index_select(0, ids))  # noqa: E731
+        return (take(self.means), take(self.quats), torch.exp(take(self.log_scales)), torch.sigmoid(take(self.opacity_logits)),
+                torch.cat([take(self.sh_dc)[:, None, :], take(self.sh_rest)], dim=1))
+
     def render(self, viewmat, K, width: int, height: int, background=None, backend: str = "auto", near: float = 0.05,
-               far: float = 12.0, **options):
-        """Rasterize the map through one camera: rasterize()'s (rgb, depth, alpha, info)."""
-        return rasterize(
-            self.means, self.quats, self.scales, self.opacities, self.sh_coefficients(), viewmat, K, width, height,
-            near=near, far=far, backend=backend, background=background, sh_degree=self.sh_degree, **options,
-        )
+               far: float = 12.0, extra: "GaussianMap | None" = None, cull: bool = True, **options):
+        """Rasterize the map (and extra, a second map of the same SH degree, drawn with it) through one camera:
+        rasterize()'s (rgb, depth, alpha, info), info's per-Gaussian entries indexed over this map then extra.
+
+        With cull (CPU tensors), a conservative frustum test on the raw parameters picks the Gaussians that may
+        reach the image first, and only those are activated and rasterized: the same image at a cost that grows
+        with what the camera sees rather than with the map (a frame of the apartment sees a fraction of it).
+        """
+        maps = [m for m in (self, extra) if m is not None and (m is self or len(m))]
+        if extra is not None and len(extra) and extra.sh_degree != self.sh_degree:
+            raise ValueError(f"extra has SH degree {extra.sh_degree}, the map {self.sh_degree}")
+        cull = cull and not self.means.is_cuda
+        if cull:
+            vm = torch.as_tensor(np.asarray(viewmat, dtype=np.float64) if not isinstance(viewmat, torch.Tensor) else viewmat)
+            Km = torch.as_tensor(np.asarray(K, dtype=np.float64) if not isinstance(K, torch.Tensor) else K)
+            vm, Km = vm.to(self.dtype), Km.to(self.dtype)
+        parts, offsets, ids_all, offset = [], [], [], 0
+        for m in maps:
+            ids = cull_frustum(m.means, m.log_scales, vm, Km, int(width), int(height), near, far) if cull else None
+            parts.append(m.activated(ids))
+            ids_all.append((torch.arange(len(m), device=m.device) if ids is None else ids) + offset)
+            offset += len(m)
+        tensors = parts[0] if len(parts) == 1 else [torch.cat(group) for group in zip(*parts)]
+        rgb, depth, alpha, info = rasterize(*tensors, viewmat, K, width, height, near=near, far=far, backend=backend,
+                                            background=background, sh_degree=self.sh_degree, **options)
+        if cull or len(parts) > 1:
+            ids = torch.cat(ids_all)
+            radii = torch.zeros(offset, dtype=torch.long, device=self.device)
+            radii[ids] = info["radii"]
+            visible_ids = info.get("visible_ids")
+            if visible_ids is None:  # gsplat reports radii only
+                visible_ids = torch.nonzero(info["radii"] > 0).squeeze(1)
+            info = {**info, "radii": radii, "visible": radii > 0, "visible_ids": ids[visible_ids]}
+        return rgb, depth, alpha, info
 
     # ---- editing --------------------------------------------------------------------------------
 
@@ -136,6 +171,16 @@ class GaussianMap:
         ]
         old = [t.detach() for t in self.parameters().values()]
         return GaussianMap(*[torch.cat([o, m]) for o, m in zip(old, new)], sh_degree=self.sh_degree)
+
+    def extend_map(self, other: "GaussianMap") -> "GaussianMap":
+        """A new map with other's Gaussians (same SH degree) appended; self when other is empty."""
+        if len(other) == 0:
+            return self
+        if other.sh_degree != self.sh_degree:
+            raise ValueError(f"cannot join maps of SH degree {self.sh_degree} and {other.sh_degree}")
+        joined = [torch.cat([a.detach(), b.detach().to(self.device, self.dtype)]) for a, b in
+                  zip(self.parameters().values(), other.parameters().values())]
+        return GaussianMap(*joined, sh_degree=self.sh_degree)
 
     def select(self, keep: torch.Tensor | np.ndarray) -> "GaussianMap":
         """A new map with only the Gaussians where keep (N,) bool is True."""

@@ -28,7 +28,7 @@ _library: ctypes.CDLL | None = None
 _load_failed = False
 _warned_missing = False
 
-ABI_VERSION = 3  # sf_abi_version() of native/tile_raster.cpp
+ABI_VERSION = 5  # sf_abi_version() of native/tile_raster.cpp
 NATIVE_TILE_SIZES = (8, 16)  # a tile row is one or two vectors of 8 float lanes
 _P = ctypes.c_void_p
 _I64 = ctypes.c_int64
@@ -45,6 +45,11 @@ def _declare(lib: ctypes.CDLL) -> None:
         fn.restype = _I64
         getattr(lib, f"sf_composite_forward_{suffix}").argtypes = [_INT, _INT, _INT, _INT, _INT, _I64, _P, _P, _P, _P, _P, _P, _P, _P, _INT]
         getattr(lib, f"sf_composite_backward_{suffix}").argtypes = [_INT, _INT, _INT, _INT, _INT, _I64, _P, _P, _P, _P, _P, _P, _P, _P, _P, _INT]
+        fn = getattr(lib, f"sf_cull_frustum_{suffix}")
+        fn.argtypes = [_I64, _P, _P, _P, _P, _INT, _INT, real, real, _P]
+        fn.restype = _I64
+    lib.sf_bbox_pairs.argtypes = [_I64, _P, _INT]
+    lib.sf_bbox_pairs.restype = _I64
     lib.sf_abi_version.restype = _INT
     if lib.sf_abi_version() != ABI_VERSION:
         raise AttributeError(f"library ABI {lib.sf_abi_version()}, expected {ABI_VERSION}")
@@ -113,6 +118,40 @@ def _real(dtype: torch.dtype, value: float):
     return ctypes.c_float(value) if dtype == torch.float32 else ctypes.c_double(value)
 
 
+def cull_frustum(means: torch.Tensor, log_scales: torch.Tensor, viewmat: torch.Tensor, K: torch.Tensor, width: int,
+                 height: int, near: float, far: float) -> torch.Tensor:
+    """(V,) int64 ids (ascending) of the Gaussians that may be visible: centre z in (near, far) and a conservative
+    bound of the alpha >= 1/255 footprint reaching the image. Raw parameters (N, 3) each; nothing is differentiated.
+
+    Uses the compiled library when it is built, else the same bound in PyTorch; either way the renderer's own
+    culling of the survivors is exact, so rendering only these ids gives the full map's image.
+    """
+    dtype = means.dtype
+    means, log_scales = means.detach().contiguous(), log_scales.detach().contiguous()
+    viewmat, K = viewmat.detach().to(dtype).contiguous(), K.detach().to(dtype).contiguous()
+    lib = load_library()
+    if lib is not None and dtype in (torch.float32, torch.float64) and not means.is_cuda:
+        ids = torch.empty(means.shape[0], dtype=torch.int64)
+        count = getattr(lib, f"sf_cull_frustum_{_suffix(dtype)}")(
+            means.shape[0], _ptr(means), _ptr(log_scales), _ptr(viewmat), _ptr(K), width, height, _real(dtype, near),
+            _real(dtype, far), _ptr(ids))
+        return ids[:count]
+    with torch.no_grad():
+        p = means @ viewmat[:3, :3].T + viewmat[:3, 3]
+        x, y, z = p.unbind(-1)
+        fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        zs = torch.where(z > 0, z, torch.ones_like(z))
+        tan_x, tan_y = 0.5 * width / fx, 0.5 * height / fy
+        tx = (x / zs).clamp(-(cx / fx + 0.3 * tan_x), (width - cx) / fx + 0.3 * tan_x)
+        ty = (y / zs).clamp(-(cy / fy + 0.3 * tan_y), (height - cy) / fy + 0.3 * tan_y)
+        s_max = log_scales.amax(dim=1).exp()
+        jac2 = (fx * fx * (1 + tx * tx) + fy * fy * (1 + ty * ty)) / (zs * zs)
+        radius = 3.34 * torch.sqrt(jac2 * s_max * s_max + 0.3) + 1
+        u, v = fx * x / zs + cx, fy * y / zs + cy
+        keep = (z > near) & (z < far) & (u + radius >= 0) & (u - radius <= width) & (v + radius >= 0) & (v - radius <= height)
+        return torch.nonzero(keep).squeeze(1).to(means.device)
+
+
 class _ProjectFunction(torch.autograd.Function):
     """(means, quats, scales) -> geom (N, 6): u, v (px), conic a, b, c, camera z; plus pixel bounds, radii, visibility."""
 
@@ -178,8 +217,7 @@ def bin_tiles(packed: torch.Tensor, bounds: torch.Tensor, width: int, height: in
     bounds = bounds.to(torch.int32).contiguous()
     tiles_x, tiles_y = -(-width // tile_size), -(-height // tile_size)
     n_tiles = tiles_x * tiles_y
-    b64 = bounds.long()
-    capacity = int(((b64[:, 1] // tile_size - b64[:, 0] // tile_size + 1) * (b64[:, 3] // tile_size - b64[:, 2] // tile_size + 1)).sum()) if len(b64) else 0
+    capacity = int(_lib().sf_bbox_pairs(bounds.shape[0], _ptr(bounds), tile_size))
     pair_gaussian = torch.empty(max(capacity, 1), dtype=torch.int32)
     offsets = torch.zeros(n_tiles, dtype=torch.int64)
     counts = torch.zeros(n_tiles, dtype=torch.int64)

@@ -107,12 +107,15 @@ def _check_inputs(means, quats, scales, opacities, colors, sh_degree, width, hei
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     if n:
         with torch.no_grad():
+            # One reduction per tensor (a NaN or inf makes the sum non-finite; an overflowing sum of finite values
+            # falls through to the exact test), so the checks cost little beside a compiled-backend render.
             for name, value in (("means", means), ("quats", quats), ("scales", scales), ("opacities", opacities), ("colors", colors)):
-                if not torch.isfinite(value).all():
+                if not bool(torch.isfinite(value.sum())) and not bool(torch.isfinite(value).all()):
                     raise ValueError(f"{name} contains NaN or inf")
-            if (opacities < 0).any() or (opacities > 1).any():
+            low, high = torch.aminmax(opacities)
+            if float(low) < 0 or float(high) > 1:
                 raise ValueError("opacities must lie in [0, 1] (activated, not logits)")
-            if (quats.norm(dim=-1) < 1e-12).any():
+            if float((quats * quats).sum(dim=-1).min()) < 1e-24:
                 raise ValueError("quats contains a zero quaternion")
     if background is not None:
         if not isinstance(background, torch.Tensor):

@@ -138,6 +138,9 @@ def update_surface_uncertainty(gmap: GaussianMap, frames, cache: OccupiedVoxelCa
         cache = OccupiedVoxelCache(cfg.voxel_size)
     elif abs(cache.voxel_size - cfg.voxel_size) > 1e-12:
         raise ValueError(f"cache voxel size {cache.voxel_size} differs from cfg.voxel_size {cfg.voxel_size}")
+    # All frames' points go into the cache in one add (a count-weighted mean does not depend on the order): one
+    # merge into the sorted voxel keys instead of one per frame.
+    points, losses = [], []
     for index, raw in enumerate(frames):
         frame = prepare_frame(raw, index, cfg.image_downscale, cfg.max_depth, gmap.device)
         if frame is None:
@@ -161,6 +164,8 @@ def update_surface_uncertainty(gmap: GaussianMap, frames, cache: OccupiedVoxelCa
         d = frame.depth_np[ys, xs].astype(np.float64)
         K = frame.K_np
         cam = np.stack([(xs + 0.5 - K[0, 2]) / K[0, 0] * d, (ys + 0.5 - K[1, 2]) / K[1, 1] * d, d], axis=1)
-        world = cam @ frame.pose[:3, :3].T + frame.pose[:3, 3]
-        cache.add(world, loss[ys, xs])
+        points.append(cam @ frame.pose[:3, :3].T + frame.pose[:3, 3])
+        losses.append(loss[ys, xs])
+    if points:
+        cache.add(np.concatenate(points), np.concatenate(losses))
     return cache, cache.surface_points(), cache.uncertainty()

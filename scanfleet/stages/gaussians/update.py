@@ -26,9 +26,10 @@ def _row(kind, step=-1, frame_id=-1, loss=math.nan, color_l1=math.nan, depth_l1=
                 n_pruned=int(n_pruned), seconds=float(seconds))
 
 
-def render_frame(gmap: GaussianMap, frame: PreparedFrame, cfg: GaussianUpdateConfig):
-    """Render the map from a prepared frame's camera: (rgb (h,w,3), depth (h,w) normalised, alpha, info)."""
-    return gmap.render(frame.viewmat, frame.K, frame.width, frame.height, backend=cfg.backend, near=cfg.near, far=cfg.far)
+def render_frame(gmap: GaussianMap, frame: PreparedFrame, cfg: GaussianUpdateConfig, extra: GaussianMap | None = None):
+    """Render the map (and extra) from a prepared frame's camera: (rgb (h,w,3), depth (h,w) normalised, alpha, info)."""
+    return gmap.render(frame.viewmat, frame.K, frame.width, frame.height, backend=cfg.backend, near=cfg.near, far=cfg.far,
+                       extra=extra)
 
 
 def frame_losses(gmap: GaussianMap, frame: PreparedFrame, cfg: GaussianUpdateConfig):
@@ -51,13 +52,14 @@ def frame_losses(gmap: GaussianMap, frame: PreparedFrame, cfg: GaussianUpdateCon
     return color_term + cfg.lambda_depth * depth_l1, color_l1, depth_l1, rgb
 
 
-def seed_mask(gmap: GaussianMap, frame: PreparedFrame, cfg: GaussianUpdateConfig) -> np.ndarray:
-    """(h, w) bool: valid depth where the map does not explain the frame (low alpha or a large depth error)."""
+def seed_mask(gmap: GaussianMap, frame: PreparedFrame, cfg: GaussianUpdateConfig, pending: GaussianMap | None = None) -> np.ndarray:
+    """(h, w) bool: valid depth where the map (with the pending seeds of this update) does not explain the frame (low
+    alpha or a large depth error)."""
     valid = frame.depth_np > 0
-    if len(gmap) == 0:
+    if len(gmap) == 0 and (pending is None or len(pending) == 0):
         return valid
     with torch.no_grad():
-        _, depth, alpha, _ = render_frame(gmap, frame, cfg)
+        _, depth, alpha, _ = render_frame(gmap, frame, cfg, extra=pending)
     alpha = alpha.cpu().numpy()
     depth = depth.cpu().numpy()
     low_alpha = alpha < cfg.seed_alpha_threshold
@@ -75,7 +77,9 @@ def _optimizer(gmap: GaussianMap, cfg: GaussianUpdateConfig) -> torch.optim.Adam
     ]
     if gmap.sh_rest.numel():
         groups.append({"params": [gmap.sh_rest], "lr": cfg.lr_sh_rest})
-    return torch.optim.Adam(groups, eps=1e-15)
+    # fused: one multi-tensor kernel per step instead of about ten passes per parameter (the map is the whole scene,
+    # so the optimizer step is O(N) however little a frame sees)
+    return torch.optim.Adam(groups, eps=1e-15, fused=gmap.means.dtype in (torch.float32, torch.float64))
 
 
 def update_gaussians(gmap: GaussianMap | None, new_frames, keyframes_pool=(), cfg: GaussianUpdateConfig = GaussianUpdateConfig()):
@@ -100,19 +104,24 @@ def update_gaussians(gmap: GaussianMap | None, new_frames, keyframes_pool=(), cf
         log.warning("update_gaussians: no usable new frame (%d given); map unchanged", len(new_frames))
         return gmap, rows
 
-    # 1. Seed where the map does not explain the new frames.
+    # 1. Seed where the map does not explain the new frames. Each frame is rendered with the seeds of the frames
+    # before it (so overlapping new frames do not seed the same surface twice); the seeds are kept apart in a
+    # small pending map and joined to the big one once at the end, not copied into it frame by frame.
+    pending = GaussianMap.empty(gmap.sh_degree, device=device, dtype=gmap.dtype)
     for frame in new:
         t0 = time.perf_counter()
-        mask = seed_mask(gmap, frame, cfg)
+        mask = seed_mask(gmap, frame, cfg, pending)
         seeds = seeds_from_depth(
             frame.rgb_np, frame.depth_np, frame.pose, frame.K_np, cfg.seed_pixel_stride, mask, cfg.seed_scale_factor,
             cfg.seed_opacity, cfg.min_scale, cfg.max_scale,
         )
-        seeds = cap_seeds(seeds, cfg.max_gaussians - len(gmap), rng)
-        gmap = gmap.extend(seeds)
+        seeds = cap_seeds(seeds, cfg.max_gaussians - len(gmap) - len(pending), rng)
+        pending = pending.extend(seeds)
         if not (frame.depth_np > 0).any():
             log.warning("frame %d has no valid depth: nothing seeded from it", frame.frame_id)
-        rows.append(_row("seed", frame_id=frame.frame_id, n_gaussians=len(gmap), n_added=len(seeds), seconds=time.perf_counter() - t0))
+        rows.append(_row("seed", frame_id=frame.frame_id, n_gaussians=len(gmap) + len(pending), n_added=len(seeds),
+                         seconds=time.perf_counter() - t0))
+    gmap = gmap.extend_map(pending)
 
     if len(gmap) == 0:
         log.warning("update_gaussians: the map has no Gaussians (no valid depth seen yet); optimisation skipped")

@@ -221,3 +221,55 @@ def test_build_is_keyed_on_the_source_and_needs_a_compiler(monkeypatch, tmp_path
     monkeypatch.delenv("CXX", raising=False)
     with pytest.raises(NativeBuildError, match="g\\+\\+"):
         native_build.build()
+
+
+def _wide_map(n=400, seed=1):
+    """A GaussianMap spread around the camera (most of it behind or beside the view), float64."""
+    from scanfleet.stages.gaussians.model import GaussianMap
+
+    g = torch.Generator().manual_seed(seed)
+    means = (torch.rand(n, 3, generator=g, dtype=torch.float64) - 0.5) * torch.tensor([12.0, 8.0, 12.0], dtype=torch.float64)
+    scales = 0.01 + 0.3 * torch.rand(n, 3, generator=g, dtype=torch.float64)
+    quats = torch.randn(n, 4, generator=g, dtype=torch.float64)
+    opac = 0.2 + 0.8 * torch.rand(n, generator=g, dtype=torch.float64)
+    colors = torch.rand(n, 3, generator=g, dtype=torch.float64)
+    gmap = GaussianMap.from_activated(means.float(), scales.float(), quats.float(), opac.float(), colors.float())
+    return GaussianMap(*[t.double() for t in gmap.parameters().values()], sh_degree=0)
+
+
+def test_frustum_cull_keeps_the_image_and_the_gradients():
+    gmap = _wide_map()
+    viewmat, K = _camera()
+    ids = native.cull_frustum(gmap.means, gmap.log_scales, viewmat, K, WIDTH, HEIGHT, 0.05, 12.0)
+    assert 0 < len(ids) < len(gmap) // 2  # it culls most of this map
+    monkey_ids = None
+    lib, failed = native._library, native._load_failed
+    try:  # the PyTorch fallback gives the same ids
+        native._library, native._load_failed = None, True
+        monkey_ids = native.cull_frustum(gmap.means, gmap.log_scales, viewmat, K, WIDTH, HEIGHT, 0.05, 12.0)
+    finally:
+        native._library, native._load_failed = lib, failed
+    assert torch.equal(ids, monkey_ids)
+    outs, grads = [], []
+    for cull in (True, False):
+        for p in gmap.parameters().values():
+            p.grad = None
+        rgb, depth, alpha, info = gmap.render(viewmat, K, WIDTH, HEIGHT, backend="cpp", cull=cull)
+        _weighted_loss(rgb, depth, alpha).backward()
+        outs.append((rgb.detach(), depth.detach(), alpha.detach(), info["radii"], info["visible_ids"]))
+        grads.append([p.grad.clone() for p in gmap.parameters().values() if p.grad is not None])
+    for a, b in zip(*outs):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    for a, b in zip(*grads):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+
+
+def test_render_with_an_extra_map_equals_the_joined_map():
+    gmap, extra = _wide_map(300, seed=2), _wide_map(200, seed=3)
+    viewmat, K = _camera()
+    with torch.no_grad():
+        both = gmap.render(viewmat, K, WIDTH, HEIGHT, backend="cpp", extra=extra)
+        joined = gmap.extend_map(extra).render(viewmat, K, WIDTH, HEIGHT, backend="cpp")
+    for a, b in zip(both[:3], joined[:3]):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    assert torch.equal(both[3]["radii"], joined[3]["radii"])

@@ -155,6 +155,35 @@ void project_forward(int64_t n, const T* means, const T* quats, const T* scales,
   }
 }
 
+// Conservative frustum cull on raw map parameters: the ids (ascending) of Gaussians whose centre z lies in
+// (near, far) and whose alpha >= 1/255 ellipse may reach the image, from means (n, 3) and log_scales (n, 3) alone.
+// The bound: the projected 2D covariance is at most |J|_F^2 s_max^2 + 0.3 (|J|_F with the frustum clamp), and an
+// opacity <= 1 puts alpha >= 1/255 within 3.33 standard deviations. Returns how many ids were written.
+template <typename T>
+int64_t cull_frustum(int64_t n, const T* means, const T* log_scales, const T* viewmat, const T* K, int width, int height,
+                     T near_plane, T far_plane, int64_t* ids) {
+  const Camera<T> cam(viewmat, K, width, height);
+  int64_t count = 0;
+  for (int64_t i = 0; i < n; ++i) {
+    const T* m = means + 3 * i;
+    const T z = cam.rot[6] * m[0] + cam.rot[7] * m[1] + cam.rot[8] * m[2] + cam.trans[2];
+    if (!(z > near_plane && z < far_plane)) continue;
+    const T x = cam.rot[0] * m[0] + cam.rot[1] * m[1] + cam.rot[2] * m[2] + cam.trans[0];
+    const T y = cam.rot[3] * m[0] + cam.rot[4] * m[1] + cam.rot[5] * m[2] + cam.trans[1];
+    const T inv_z = T(1) / z;
+    const T tx = std::min(std::max(x * inv_z, -cam.lim_x_neg), cam.lim_x_pos);
+    const T ty = std::min(std::max(y * inv_z, -cam.lim_y_neg), cam.lim_y_pos);
+    const T* ls = log_scales + 3 * i;
+    const T s_max = std::exp(std::max(ls[0], std::max(ls[1], ls[2])));
+    const T jac2 = (cam.fx * cam.fx * (1 + tx * tx) + cam.fy * cam.fy * (1 + ty * ty)) * inv_z * inv_z;
+    const T radius = T(3.34) * std::sqrt(jac2 * s_max * s_max + T(kEps2d)) + T(1);
+    const T u = cam.fx * x * inv_z + cam.cx, v = cam.fy * y * inv_z + cam.cy;
+    if (u + radius < 0 || u - radius > width || v + radius < 0 || v - radius > height) continue;
+    ids[count++] = i;
+  }
+  return count;
+}
+
 // grad_geom (n, 6) -> grad_means (n, 3), grad_quats (n, 4), grad_scales (n, 3) (written, not accumulated).
 template <typename T>
 void project_backward(int64_t n, const T* means, const T* quats, const T* scales, const T* viewmat, const T* K, int width,
@@ -277,16 +306,24 @@ int64_t bin_tiles(int64_t v, const T* packed, const int32_t* bounds, int tile_si
     std::stable_sort(order.begin(), order.end(),
                      [packed](int32_t i, int32_t j) { return packed[kPackedWidth * i + 9] < packed[kPackedWidth * j + 9]; });
   } else {
-  // Depth order: camera z > 0, so the bits of z as float sort like z; index in the low bits keeps ties stable.
-  std::vector<uint64_t> keys(v);
-  for (int64_t i = 0; i < v; ++i) {
-    const float z = static_cast<float>(packed[kPackedWidth * i + 9]);
-    uint32_t zbits;
-    std::memcpy(&zbits, &z, sizeof(zbits));
-    keys[i] = (static_cast<uint64_t>(zbits) << 32) | static_cast<uint64_t>(i);
-  }
-  std::sort(keys.begin(), keys.end());
-  for (int64_t i = 0; i < v; ++i) order[i] = static_cast<int32_t>(keys[i] & 0xffffffffu);
+    // Depth order by an LSD radix sort of the bits of z (camera z > 0, so its float bits sort like z), three
+    // passes of 11 bits; stable, so equal depths keep index order.
+    std::vector<uint64_t> keys(v), tmp(v);
+    for (int64_t i = 0; i < v; ++i) {
+      const float z = static_cast<float>(packed[kPackedWidth * i + 9]);
+      uint32_t zbits;
+      std::memcpy(&zbits, &z, sizeof(zbits));
+      keys[i] = (static_cast<uint64_t>(zbits) << 32) | static_cast<uint64_t>(i);
+    }
+    for (int pass = 0; pass < 3; ++pass) {
+      const int shift = 32 + 11 * pass;
+      std::vector<int64_t> hist(2049, 0);
+      for (int64_t i = 0; i < v; ++i) ++hist[((keys[i] >> shift) & 2047) + 1];
+      for (int b = 0; b < 2048; ++b) hist[b + 1] += hist[b];
+      for (int64_t i = 0; i < v; ++i) tmp[hist[(keys[i] >> shift) & 2047]++] = keys[i];
+      keys.swap(tmp);
+    }
+    for (int64_t i = 0; i < v; ++i) order[i] = static_cast<int32_t>(keys[i] & 0xffffffffu);
   }
   std::vector<int32_t> pair_tile;
   std::vector<int32_t> pair_g;
@@ -334,6 +371,16 @@ int64_t bin_tiles(int64_t v, const T* packed, const int32_t* bounds, int tile_si
   }
   stats[0] = dropped;
   return m;
+}
+
+// Upper bound of the pairs bin_tiles writes: the tiles of every Gaussian's pixel bbox (bounds (v, 4)).
+int64_t bbox_pairs(int64_t v, const int32_t* bounds, int tile_size) {
+  int64_t total = 0;
+  for (int64_t i = 0; i < v; ++i) {
+    const int32_t* b = bounds + 4 * i;
+    total += static_cast<int64_t>(b[1] / tile_size - b[0] / tile_size + 1) * (b[3] / tile_size - b[2] / tile_size + 1);
+  }
+  return total;
 }
 
 // ---------------------------------------------------------------------------------------------------
@@ -745,7 +792,20 @@ void composite_backward(const TileGrid grid, int64_t v, const T* packed, const i
                           tile_offsets, t_final, n_visited, grad_acc, grad_t_final, grad_packed, nthreads);        \
   }
 
+#define SCANFLEET_INSTANTIATE_CULL(T, SUFFIX)                                                                     \
+  SCANFLEET_EXPORT int64_t sf_cull_frustum_##SUFFIX(int64_t n, const T* means, const T* log_scales,                 \
+                                                    const T* viewmat, const T* K, int width, int height,          \
+                                                    T near_plane, T far_plane, int64_t* ids) {                    \
+    return cull_frustum<T>(n, means, log_scales, viewmat, K, width, height, near_plane, far_plane, ids);          \
+  }
+
+SCANFLEET_INSTANTIATE_CULL(float, f32)
+SCANFLEET_INSTANTIATE_CULL(double, f64)
 SCANFLEET_INSTANTIATE(float, f32)
 SCANFLEET_INSTANTIATE(double, f64)
 
-SCANFLEET_EXPORT int sf_abi_version() { return 3; }
+SCANFLEET_EXPORT int64_t sf_bbox_pairs(int64_t v, const int32_t* bounds, int tile_size) {
+  return bbox_pairs(v, bounds, tile_size);
+}
+
+SCANFLEET_EXPORT int sf_abi_version() { return 5; }
