@@ -26,11 +26,11 @@ import numpy as np
 import pyarrow.parquet as pq
 import torch
 
-from scanfleet.config import build_config
+from scanfleet.configure import build_config
 from scanfleet.datasets.scenes import load_scene
 from scanfleet.datasets.simulator import SimulatorSource, sweep_trajectory
 from scanfleet.datasets.trajectory import viewpoints_table
-from scanfleet.perception import gaussians_table, held_out_truth, occupied_voxels_table, render_quality
+from scanfleet.run.perception import gaussians_table, held_out_truth, occupied_voxels_table, render_quality
 from scanfleet.stages.gaussians import update_gaussians
 from scanfleet.stages.gaussians.uncertainty import update_surface_uncertainty
 
