@@ -577,8 +577,10 @@ class GaussianUpdateConfig:
     """SH degree of the colours: 0 (view-independent, default on the CPU) up to 3 (the paper's value)."""
     max_gaussians: int = 300_000
     """Cap on the map size; seeding beyond it keeps a random subset of the new seeds and warns."""
-    steps: int = 40
-    """Adam steps per update_gaussians call; each step renders frames_per_step frames."""
+    steps: int = 200
+    """Adam steps per update_gaussians call; each step renders frames_per_step frames. 200 since the compiled CPU
+    rasterizer (40 before): on the apartment sweep (160 frames per update) the second update's held-out PSNR went
+    from 23.8 dB with 40 steps to 26.0 dB with 200."""
     frames_per_step: int = 1
     """Frames rendered (and their losses summed) per Adam step."""
     keyframe_sample: int = 16

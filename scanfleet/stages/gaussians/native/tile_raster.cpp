@@ -329,16 +329,27 @@ int64_t bin_tiles(int64_t v, const T* packed, const int32_t* bounds, int tile_si
   std::vector<int32_t> pair_g;
   pair_tile.reserve(static_cast<size_t>(std::min<int64_t>(capacity, 1 << 24)));
   pair_g.reserve(pair_tile.capacity());
+  constexpr int64_t kAhead = 16;  // depth order visits the Gaussians at random: prefetch their rows
   for (int64_t k = 0; k < v; ++k) {
+    if (k + kAhead < v) {
+      const int32_t ahead = order[k + kAhead];
+      __builtin_prefetch(bounds + 4 * ahead);
+      __builtin_prefetch(packed + kPackedWidth * static_cast<int64_t>(ahead));
+    }
     const int32_t g = order[k];
     const int32_t* bd = bounds + 4 * g;
     const int tx0 = bd[0] / tile_size, tx1 = bd[1] / tile_size, ty0 = bd[2] / tile_size, ty1 = bd[3] / tile_size;
     const bool single = (tx0 == tx1) && (ty0 == ty1);
+    if (single) {  // one tile: its pixel bbox lies inside it, nothing to test
+      pair_tile.push_back(ty0 * tiles_x + tx0);
+      pair_g.push_back(g);
+      continue;
+    }
     const T* p = packed + kPackedWidth * g;
     const T level = std::log(p[5] / T(kAlphaThreshold));
     for (int ty = ty0; ty <= ty1; ++ty) {
       for (int tx = tx0; tx <= tx1; ++tx) {
-        if (exact && !single) {
+        if (exact) {
           const T x0 = T(tx * tile_size) + T(0.5), y0 = T(ty * tile_size) + T(0.5);
           const T x1 = std::min(x0 + T(tile_size - 1), T(width) - T(0.5));
           const T y1 = std::min(y0 + T(tile_size - 1), T(height) - T(0.5));
@@ -541,6 +552,12 @@ void composite_forward_impl(const TileGrid grid, int64_t v, const T* packed, con
     const V max_alpha = V{} + T(kMaxAlpha), zero = V{};
     for (int64_t j = 0; j < count && alive > 0; ++j) {
       const int32_t gid = pair_gaussian[start + j];
+      if (j + 8 < count) {
+        const int32_t ahead = pair_gaussian[start + j + 8];
+        __builtin_prefetch(packed + kPackedWidth * static_cast<int64_t>(ahead));
+        __builtin_prefetch(bounds + 4 * ahead);
+        __builtin_prefetch(log_op_all.data() + ahead);
+      }
       const T* g = packed + kPackedWidth * static_cast<int64_t>(gid);
       const T u = g[0], vv = g[1], half_a = T(0.5) * g[2], cb = g[3], half_c = T(0.5) * g[4];
       const T log_op = log_op_all[gid], f0 = g[6], f1 = g[7], f2 = g[8], f3 = g[9];
@@ -639,6 +656,13 @@ void composite_backward_impl(const TileGrid grid, int64_t v, const T* packed, co
       const V max_alpha = V{} + T(kMaxAlpha), zero = V{};
       for (int32_t j = max_last - 1; j >= 0; --j) {
         const int32_t gid = pair_gaussian[start + j];
+        if (j >= 8) {
+          const int32_t ahead = pair_gaussian[start + j - 8];
+          __builtin_prefetch(packed + kPackedWidth * static_cast<int64_t>(ahead));
+          __builtin_prefetch(bounds + 4 * ahead);
+          __builtin_prefetch(log_op_all.data() + ahead);
+          __builtin_prefetch(grad + kPackedWidth * static_cast<int64_t>(ahead), 1);
+        }
         const T* g = packed + kPackedWidth * static_cast<int64_t>(gid);
         const T u = g[0], vv = g[1], ca = g[2], cb = g[3], cc = g[4], op = g[5];
         const T half_a = T(0.5) * ca, half_c = T(0.5) * cc, log_op = log_op_all[gid];
