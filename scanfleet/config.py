@@ -621,6 +621,13 @@ class GaussianUpdateConfig:
     """Lower bound of initial scales, metres."""
     max_scale: float = 0.2
     """Upper bound of initial scales, metres; larger Gaussians are pruned after optimisation too."""
+    densify_fraction: float = 0.0
+    """Share of the map densified once per update (3DGS-style clone/split of the Gaussians with the largest mean
+    view-space gradient over the steps before densify_at); 0 turns densification off."""
+    densify_at: float = 0.5
+    """When to densify, as a fraction of the update's steps (the gradient statistics come from the steps before)."""
+    densify_split_scale: float = 0.02
+    """Gaussians larger than this (max scale, metres) are split in two smaller ones; smaller ones are cloned."""
     prune_opacity: float = 0.005
     """Gaussians below this opacity after optimisation are removed."""
     image_downscale: int = 1
@@ -643,6 +650,8 @@ class GaussianUpdateConfig:
         _require(self.max_gaussians >= 1, "gaussians.max_gaussians must be at least 1")
         _require(self.steps >= 0 and self.frames_per_step >= 1 and self.keyframe_sample >= 0, "gaussians.steps, frames_per_step, keyframe_sample must be >= 0 (frames_per_step >= 1)")
         _require(0 <= self.new_frame_share <= 1, "gaussians.new_frame_share must be in [0, 1]")
+        _require(0 <= self.densify_fraction <= 1 and 0 < self.densify_at < 1 and self.densify_split_scale > 0,
+                 "gaussians.densify_fraction must be in [0, 1], densify_at in (0, 1), densify_split_scale > 0")
         _require(self.seed_pixel_stride >= 1 and self.image_downscale >= 1, "gaussians.seed_pixel_stride and image_downscale must be >= 1")
         _require(0 < self.near < self.far, "gaussians needs 0 < near < far")
         _require(self.backend in ("auto", "cpp", "torch", "gsplat"), "gaussians.backend must be auto, cpp, torch or gsplat")
@@ -1053,6 +1062,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "tsdf.voxel_size": 0.05,
         "tsdf.block_count": 4000,
         "metrics.n_samples": 20_000,
+        "gaussians.steps": 40,  # the tests' tiny runs keep the training they were written against
     },
     "default": {},
     "paper": {

@@ -371,7 +371,7 @@ OCCUPIED_VOXELS = _schema(
 
 TRAINING_LOG = _schema(
     [
-        _f("kind", pa.string(), doc="seed, step, prune or summary"),
+        _f("kind", pa.string(), doc="seed, step, densify, prune or summary"),
         _f("step", pa.int32()),
         _f("frame_id", pa.int32()),
         _f("loss", pa.float64()),

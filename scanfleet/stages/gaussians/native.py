@@ -303,6 +303,7 @@ def rasterize_native(means, quats, scales, opacities, colors, sh_degree, viewmat
         "radii": radii,
         "visible_ids": ids,
         "means2d": packed[:, 0:2],
+        "packed": packed,
         "depths": packed[:, 9],
         "accumulated_depth": accumulated_depth,
         "tile_pairs": plan.tile_pairs,

@@ -676,6 +676,7 @@ def _rasterize_torch(means, quats, scales, opacities, colors, sh_degree, viewmat
         "radii": radii,
         "visible_ids": proj.ids,
         "means2d": proj.means2d,
+        "packed": proj.packed,
         "depths": proj.depths,
         "accumulated_depth": accumulated_depth,
         "tile_pairs": plan.stats["tile_pairs"],
@@ -792,8 +793,10 @@ def rasterize(
             (gsplat's "ED"); the unnormalised sum_i w_i z_i is info["accumulated_depth"].
         alpha: (H, W) accumulated opacity 1 - T_final in [0, 1].
         info: dict with "backend", "radii" (N,) int64 pixel radius (0 = culled), "visible" (N,) bool,
-            "means2d" (V, 2) projected means of the visible Gaussians "visible_ids" (V,) (torch backend; call
-            ``info["means2d"].retain_grad()`` before backward for densification statistics), "depths" (V,),
+            "means2d" (V, 2) projected means of the visible Gaussians "visible_ids" (V,) (torch and cpp backends),
+            "packed" (V, 10) the rows the compositing differentiates (u, v, conic, opacity, rgb, z; call
+            ``info["packed"].retain_grad()`` before backward: its grad[:, :2] is the view-space positional gradient
+            that densification uses), "depths" (V,),
             "accumulated_depth" (H, W) and, for the torch backend, pair counts ("tile_pairs", "bbox_pairs",
             "dropped_pairs", and with collect_stats "evaluated_pairs", "composited_pairs").
     """

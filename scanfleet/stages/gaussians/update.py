@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 import logging
 import math
 import time
@@ -32,13 +33,70 @@ def render_frame(gmap: GaussianMap, frame: PreparedFrame, cfg: GaussianUpdateCon
                        extra=extra)
 
 
-def frame_losses(gmap: GaussianMap, frame: PreparedFrame, cfg: GaussianUpdateConfig):
+class GradientStats:
+    """Per Gaussian of a map: the summed norm of the view-space positional gradient (loss per pixel of mean motion)
+    over the training renders that saw it, and how many renders saw it (what 3DGS densifies by)."""
+
+    def __init__(self, n: int):
+        self.total = torch.zeros(n)
+        self.count = torch.zeros(n)
+        self._pending: list = []
+
+    def watch(self, info: dict) -> None:
+        """Keep the gradient of this render's projected means (call before backward)."""
+        packed = info.get("packed")  # (V, 10), u and v first; means2d is a view outside the graph, without a grad
+        if packed is not None and packed.requires_grad and len(packed):
+            packed.retain_grad()
+            self._pending.append((packed, info["visible_ids"]))
+
+    def collect(self) -> None:
+        """Add the watched renders' gradients (call after backward)."""
+        for packed, ids in self._pending:
+            if packed.grad is not None:
+                self.total.index_add_(0, ids.cpu(), packed.grad[:, :2].detach().norm(dim=1).cpu().to(self.total.dtype))
+                self.count.index_add_(0, ids.cpu(), torch.ones(len(ids)))
+        self._pending.clear()
+
+    def mean(self) -> torch.Tensor:
+        """(N,) mean gradient norm, 0 for Gaussians no render saw."""
+        return torch.where(self.count > 0, self.total / self.count.clamp_min(1), torch.zeros_like(self.total))
+
+
+def densify(gmap: GaussianMap, grad_mean: torch.Tensor, cfg: GaussianUpdateConfig, rng: np.random.Generator) -> tuple[GaussianMap, int]:
+    """3DGS-style densification where the loss says so: the densify_fraction of Gaussians with the largest mean
+    view-space gradient (within the max_gaussians cap) get a second Gaussian. Large ones (max scale above
+    densify_split_scale metres) are split: both halves shrink by 1.6 and the new one sits at a point drawn from the
+    parent; small ones are cloned in place (the following steps pull the two apart). Returns (map, Gaussians added)."""
+    n = len(gmap)
+    k = min(int(cfg.densify_fraction * n), cfg.max_gaussians - n, int((grad_mean > 0).sum()))
+    if k <= 0:
+        return gmap, 0
+    idx = torch.topk(grad_mean, k).indices
+    params = {name: t.detach().clone() for name, t in gmap.parameters().items()}
+    with torch.no_grad():
+        scales = params["log_scales"][idx].exp()
+        split = scales.amax(dim=1) > cfg.densify_split_scale
+        gen = torch.Generator().manual_seed(int(rng.integers(2**31)))
+        rot = importlib.import_module("scanfleet.stages.gaussians.rasterize").quaternion_to_rotation(params["quats"][idx])
+        offset = (rot @ (torch.randn(k, 3, generator=gen, dtype=scales.dtype) * scales)[..., None])[..., 0]
+        child = {name: t[idx].clone() for name, t in params.items()}
+        child["means"] = torch.where(split[:, None], child["means"] + offset, child["means"])
+        shrink = torch.where(split, torch.full_like(split, math.log(1.6), dtype=scales.dtype), torch.zeros_like(split, dtype=scales.dtype))
+        child["log_scales"] = child["log_scales"] - shrink[:, None]
+        params["log_scales"][idx] = params["log_scales"][idx] - shrink[:, None]
+    joined = [torch.cat([params[name], child[name]]) for name in params]
+    return GaussianMap(*joined, sh_degree=gmap.sh_degree), k
+
+
+def frame_losses(gmap: GaussianMap, frame: PreparedFrame, cfg: GaussianUpdateConfig, stats: GradientStats | None = None):
     """(total loss, colour L1, depth L1, rendered rgb) of one frame: colour over all pixels, depth over valid ones.
 
     The depth term compares the accumulated depth sum_i w_i z_i with the measured depth, so that pixels the map
     leaves transparent are penalised as well as wrong depths.
     """
     rgb, _, _, info = render_frame(gmap, frame, cfg)
+    if stats is not None:
+        stats.watch(info)
     color_l1 = (rgb - frame.rgb).abs().mean()
     if cfg.ssim_weight > 0:
         color_term = (1 - cfg.ssim_weight) * color_l1 + cfg.ssim_weight * (1 - ssim_map(rgb, frame.rgb).mean())
@@ -133,7 +191,15 @@ def update_gaussians(gmap: GaussianMap | None, new_frames, keyframes_pool=(), cf
     old_idx = rng.choice(len(pool), size=n_old, replace=False) if n_old else []
     old = [p for p in (prepare(pool[i], int(i)) for i in old_idx) if p is not None]
     opt = _optimizer(gmap, cfg)
+    densify_step = int(cfg.densify_at * cfg.steps) if cfg.densify_fraction > 0 else -1
+    stats = GradientStats(len(gmap)) if densify_step > 0 else None
+    n_densified = 0
     for step in range(cfg.steps):
+        if step == densify_step:
+            t0 = time.perf_counter()
+            gmap, n_densified = densify(gmap, stats.mean(), cfg, rng)
+            opt, stats = _optimizer(gmap, cfg), None
+            rows.append(_row("densify", step, n_gaussians=len(gmap), n_added=n_densified, seconds=time.perf_counter() - t0))
         t0 = time.perf_counter()
         chosen = []
         for _ in range(cfg.frames_per_step):
@@ -144,12 +210,14 @@ def update_gaussians(gmap: GaussianMap | None, new_frames, keyframes_pool=(), cf
         total = color_sum = depth_sum = 0.0
         mse_sum = 0.0
         for frame in chosen:
-            loss, color_l1, depth_l1, rgb = frame_losses(gmap, frame, cfg)
+            loss, color_l1, depth_l1, rgb = frame_losses(gmap, frame, cfg, stats)
             total = total + loss
             color_sum += float(color_l1.detach())
             depth_sum += float(depth_l1.detach())
             mse_sum += float(((rgb.detach() - frame.rgb) ** 2).mean())
         total.backward()
+        if stats is not None:
+            stats.collect()
         opt.step()
         k = len(chosen)
         psnr = 10 * math.log10(1.0 / max(mse_sum / k, 1e-12))

@@ -88,3 +88,39 @@ def test_downscaled_training_and_sh_degree(box_views):
     gmap, rows = update_gaussians(None, train[:2], [], cfg)
     assert gmap.sh_degree == 1 and gmap.sh_rest.shape[1:] == (3, 3)
     assert rows[-1]["n_gaussians"] == len(gmap) > 0
+
+
+def test_densify_splits_large_and_clones_small_gaussians_with_the_largest_gradients():
+    from scanfleet.stages.gaussians.update import densify
+
+    n = 10
+    scales = torch.full((n, 3), 0.01)
+    scales[:5] = 0.05  # the first five are above densify_split_scale
+    gmap = GaussianMap.from_activated(torch.randn(n, 3), scales, torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
+                                      torch.full((n,), 0.5), torch.rand(n, 3))
+    grad = torch.zeros(n)
+    grad[[1, 2, 7, 8]] = torch.tensor([4.0, 3.0, 2.0, 1.0])
+    cfg = GaussianUpdateConfig(densify_fraction=0.3, densify_split_scale=0.02)
+    dense, added = densify(gmap, grad, cfg, np.random.default_rng(0))
+    assert added == 3 and len(dense) == n + 3  # 30 % of ten, the three largest gradients: 1, 2 and 7
+    ratio = float(np.log(1.6))
+    for parent, child in ((1, n), (2, n + 1)):  # split: both shrink by 1.6, the child moves off the parent's mean
+        torch.testing.assert_close(dense.log_scales[parent], gmap.log_scales[parent] - ratio)
+        torch.testing.assert_close(dense.log_scales[child], gmap.log_scales[parent] - ratio)
+        assert float((dense.means[child] - gmap.means[parent]).norm()) > 0
+    torch.testing.assert_close(dense.means[n + 2], gmap.means[7])  # clone: an exact copy
+    torch.testing.assert_close(dense.log_scales[n + 2], gmap.log_scales[7])
+    torch.testing.assert_close(dense.means[:n], gmap.means)
+    capped, added = densify(gmap, grad, GaussianUpdateConfig(densify_fraction=0.3, max_gaussians=11), np.random.default_rng(0))
+    assert added == 1 and len(capped) == 11
+    assert densify(gmap, torch.zeros(n), cfg, np.random.default_rng(0))[1] == 0  # no gradient seen: nothing to do
+
+
+def test_densification_during_an_update_follows_the_loss(box_views):
+    train, held_out = box_views
+    cfg = GaussianUpdateConfig(steps=30, seed_pixel_stride=2, densify_fraction=0.1)
+    gmap, rows = update_gaussians(None, train, [], cfg)
+    (row,) = [r for r in rows if r["kind"] == "densify"]
+    seeded = sum(r["n_added"] for r in rows if r["kind"] == "seed")
+    assert row["step"] == 15 and row["n_added"] == int(0.1 * seeded) and row["n_gaussians"] == seeded + row["n_added"]
+    assert _held_out_psnr(gmap, held_out, cfg) > 20.0
