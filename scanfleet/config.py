@@ -583,9 +583,10 @@ class GaussianUpdateConfig:
     from 23.8 dB with 40 steps to 26.0 dB with 200."""
     frames_per_step: int = 1
     """Frames rendered (and their losses summed) per Adam step."""
-    keyframe_sample: int = 16
+    keyframe_sample: int = 64
     """Older keyframes drawn at random from the pool to train beside the new frames (fights forgetting; on the studio
-    sweep 16 gave 23.2 dB held-out PSNR against 22.0 with 4)."""
+    sweep 16 gave 23.2 dB held-out PSNR against 22.0 with 4; on the apartment sweep with 200 steps, 64 gave 26.7 dB
+    after the second update against 26.0 with 16, at no measurable cost)."""
     new_frame_share: float = 0.5
     """Fraction of steps that train on a new frame; the rest train on the sampled older keyframes."""
     lr_means: float = 5e-4
