@@ -577,16 +577,17 @@ class GaussianUpdateConfig:
     """SH degree of the colours: 0 (view-independent, default on the CPU) up to 3 (the paper's value)."""
     max_gaussians: int = 300_000
     """Cap on the map size; seeding beyond it keeps a random subset of the new seeds and warns."""
-    steps: int = 200
-    """Adam steps per update_gaussians call; each step renders frames_per_step frames. 200 since the compiled CPU
-    rasterizer (40 before): on the apartment sweep (160 frames per update) the second update's held-out PSNR went
-    from 23.8 dB with 40 steps to 26.0 dB with 200."""
+    steps: int = 40
+    """Adam steps per update_gaussians call; each step renders frames_per_step frames. With the compiled rasterizer
+    200 pay on the autonomous apartment run (23.4 dB held-out PSNR against 22.2, 23.9 with keyframe_sample=64) but
+    make the studio sweep's online curve unstable (a dip of 8 dB in its seventh iteration, which trains 200 steps on
+    a few new frames), so the default stays 40: `--set gaussians.steps=200 --set gaussians.keyframe_sample=64`."""
     frames_per_step: int = 1
     """Frames rendered (and their losses summed) per Adam step."""
-    keyframe_sample: int = 64
+    keyframe_sample: int = 16
     """Older keyframes drawn at random from the pool to train beside the new frames (fights forgetting; on the studio
     sweep 16 gave 23.2 dB held-out PSNR against 22.0 with 4; on the apartment sweep with 200 steps, 64 gave 26.7 dB
-    after the second update against 26.0 with 16, at no measurable cost)."""
+    after the second update against 26.0 with 16)."""
     new_frame_share: float = 0.5
     """Fraction of steps that train on a new frame; the rest train on the sampled older keyframes."""
     lr_means: float = 5e-4
@@ -1063,7 +1064,6 @@ PRESETS: dict[str, dict[str, Any]] = {
         "tsdf.voxel_size": 0.05,
         "tsdf.block_count": 4000,
         "metrics.n_samples": 20_000,
-        "gaussians.steps": 40,  # the tests' tiny runs keep the training they were written against
     },
     "default": {},
     "paper": {

@@ -28,9 +28,8 @@ def test_studio_sweep_psnr_rises_and_reaches_22_db(tmp_path):
     iterations = sorted(int(p.name.split("_")[1]) for p in result.run_dir.glob("iter_*"))
     curve = [float(np.mean(render_quality(_map_after(result.run_dir, it), views, truths, config)[0])) for it in iterations]
     assert curve[-1] >= 22.0 and curve[0] < curve[-1] - 5.0, curve
-    # rising as frames arrive: each iteration's PSNR is within 1.5 dB of the best one before it (online training
-    # wobbles: with 200 steps per update a new iteration's frames pull harder, measured 21.2 -> 19.8 -> 24.2 dB on
-    # the way to 24.7+), and the second half of the capture is better on average than the first
-    assert all(c >= max(curve[:i]) - 1.5 for i, c in enumerate(curve) if i), curve
+    # rising as frames arrive: each iteration's PSNR is within 1 dB of the best one before it (online training
+    # wobbles a little), and the second half of the capture is better on average than the first
+    assert all(c >= max(curve[:i]) - 1.0 for i, c in enumerate(curve) if i), curve
     half = len(curve) // 2
     assert np.mean(curve[half:]) > np.mean(curve[:half]), curve
