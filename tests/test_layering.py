@@ -16,9 +16,9 @@ LAYERS = {
     "core": ("scanfleet", "scanfleet.errors", "scanfleet.geometry", "scanfleet.config", "scanfleet.configure",
              "scanfleet.variants", "scanfleet.schema", "scanfleet.frames", "scanfleet.limits"),
     "store": ("scanfleet.store",),
-    "stages": ("scanfleet.stages",),
+    "stages": ("scanfleet.stages", "scanfleet.models"),  # models: the packaged perception models the proposers run
     "sources": ("scanfleet.datasets",),
-    "metrics": ("scanfleet.metrics", "scanfleet.segment_metrics", "scanfleet.plots"),
+    "metrics": ("scanfleet.metrics", "scanfleet.segment_metrics", "scanfleet.plots", "scanfleet.activity"),
     "run": ("scanfleet.run",),
     "flows": ("scanfleet.flows", "scanfleet.inspect", "scanfleet.viewer"),
     "face": ("scanfleet.cli", "scanfleet.__main__"),
