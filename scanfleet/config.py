@@ -680,12 +680,16 @@ class GaussianUpdateConfig:
     max_gaussians: int = 300_000
     """Cap on the map size; seeding beyond it keeps a random subset of the new seeds and warns."""
     steps: int = 40
-    """Adam steps per update_gaussians call; each step renders frames_per_step frames."""
+    """Adam steps per update_gaussians call; each step renders frames_per_step frames. With the compiled rasterizer
+    200 pay on the autonomous apartment run (23.4 dB held-out PSNR against 22.2, 23.9 with keyframe_sample=64) but
+    make the studio sweep's online curve unstable (a dip of 8 dB in its seventh iteration, which trains 200 steps on
+    a few new frames), so the default stays 40: `--set gaussians.steps=200 --set gaussians.keyframe_sample=64`."""
     frames_per_step: int = 1
     """Frames rendered (and their losses summed) per Adam step."""
     keyframe_sample: int = 16
     """Older keyframes drawn at random from the pool to train beside the new frames (fights forgetting; on the studio
-    sweep 16 gave 23.2 dB held-out PSNR against 22.0 with 4)."""
+    sweep 16 gave 23.2 dB held-out PSNR against 22.0 with 4; on the apartment sweep with 200 steps, 64 gave 26.7 dB
+    after the second update against 26.0 with 16)."""
     new_frame_share: float = 0.5
     """Fraction of steps that train on a new frame; the rest train on the sampled older keyframes."""
     lr_means: float = 5e-4
@@ -721,6 +725,13 @@ class GaussianUpdateConfig:
     """Lower bound of initial scales, metres."""
     max_scale: float = 0.2
     """Upper bound of initial scales, metres; larger Gaussians are pruned after optimisation too."""
+    densify_fraction: float = 0.0
+    """Share of the map densified once per update (3DGS-style clone/split of the Gaussians with the largest mean
+    view-space gradient over the steps before densify_at); 0 turns densification off."""
+    densify_at: float = 0.5
+    """When to densify, as a fraction of the update's steps (the gradient statistics come from the steps before)."""
+    densify_split_scale: float = 0.02
+    """Gaussians larger than this (max scale, metres) are split in two smaller ones; smaller ones are cloned."""
     prune_opacity: float = 0.005
     """Gaussians below this opacity after optimisation are removed."""
     image_downscale: int = 1
@@ -730,7 +741,7 @@ class GaussianUpdateConfig:
     far: float = 12.0
     """Far plane of the training renders, metres; measured depth beyond it is ignored."""
     backend: str = "auto"
-    """Rasterizer backend: auto, torch or gsplat."""
+    """Rasterizer backend: auto (gsplat on CUDA, else the compiled CPU one when built, else torch), cpp, torch or gsplat."""
     seed: int = 0
     """Random seed of keyframe sampling and seed subsampling."""
     enabled: bool = True
@@ -743,9 +754,11 @@ class GaussianUpdateConfig:
         _require(self.max_gaussians >= 1, "gaussians.max_gaussians must be at least 1")
         _require(self.steps >= 0 and self.frames_per_step >= 1 and self.keyframe_sample >= 0, "gaussians.steps, frames_per_step, keyframe_sample must be >= 0 (frames_per_step >= 1)")
         _require(0 <= self.new_frame_share <= 1, "gaussians.new_frame_share must be in [0, 1]")
+        _require(0 <= self.densify_fraction <= 1 and 0 < self.densify_at < 1 and self.densify_split_scale > 0,
+                 "gaussians.densify_fraction must be in [0, 1], densify_at in (0, 1), densify_split_scale > 0")
         _require(self.seed_pixel_stride >= 1 and self.image_downscale >= 1, "gaussians.seed_pixel_stride and image_downscale must be >= 1")
         _require(0 < self.near < self.far, "gaussians needs 0 < near < far")
-        _require(self.backend in ("auto", "torch", "gsplat"), "gaussians.backend must be auto, torch or gsplat")
+        _require(self.backend in ("auto", "cpp", "torch", "gsplat"), "gaussians.backend must be auto, cpp, torch or gsplat")
         _require(self.threads >= 1, "gaussians.threads must be at least 1")
 
 

@@ -36,6 +36,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from scanfleet.stages.gaussians import native
 from scanfleet.stages.gaussians.sh import MAX_SH_DEGREE, evaluate_sh, num_sh_bases
 
 log = logging.getLogger(__name__)
@@ -44,7 +45,7 @@ ALPHA_THRESHOLD = 1.0 / 255.0  # pairs below this alpha are skipped
 MAX_ALPHA = 0.999  # per-pair alpha clamp
 TRANSMITTANCE_EPS = 1e-4  # a pixel stops before its transmittance would reach this
 EPS2D = 0.3  # px^2 added to the projected covariance (low-pass filter)
-BACKENDS = ("auto", "torch", "gsplat")
+BACKENDS = ("auto", "cpp", "torch", "gsplat")
 
 _DUMMY_LOG_OPACITY = -1.0e4  # padding slots: their log alpha is clamped to _MIN_LOG_ALPHA, below the threshold
 _MIN_LOG_ALPHA = -12.0  # log alpha is clamped here before exp (exp(-12) = 6e-6 < 1/255: no change in output)
@@ -106,12 +107,15 @@ def _check_inputs(means, quats, scales, opacities, colors, sh_degree, width, hei
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     if n:
         with torch.no_grad():
+            # One reduction per tensor (a NaN or inf makes the sum non-finite; an overflowing sum of finite values
+            # falls through to the exact test), so the checks cost little beside a compiled-backend render.
             for name, value in (("means", means), ("quats", quats), ("scales", scales), ("opacities", opacities), ("colors", colors)):
-                if not torch.isfinite(value).all():
+                if not bool(torch.isfinite(value.sum())) and not bool(torch.isfinite(value).all()):
                     raise ValueError(f"{name} contains NaN or inf")
-            if (opacities < 0).any() or (opacities > 1).any():
+            low, high = torch.aminmax(opacities)
+            if float(low) < 0 or float(high) > 1:
                 raise ValueError("opacities must lie in [0, 1] (activated, not logits)")
-            if (quats.norm(dim=-1) < 1e-12).any():
+            if float((quats * quats).sum(dim=-1).min()) < 1e-24:
                 raise ValueError("quats contains a zero quaternion")
     if background is not None:
         if not isinstance(background, torch.Tensor):
@@ -672,6 +676,7 @@ def _rasterize_torch(means, quats, scales, opacities, colors, sh_degree, viewmat
         "radii": radii,
         "visible_ids": proj.ids,
         "means2d": proj.means2d,
+        "packed": proj.packed,
         "depths": proj.depths,
         "accumulated_depth": accumulated_depth,
         "tile_pairs": plan.stats["tile_pairs"],
@@ -725,6 +730,17 @@ def _rasterize_gsplat(means, quats, scales, opacities, colors, sh_degree, viewma
 # --------------------------------------------------------------------------------------------------
 
 
+def _auto_backend(means: torch.Tensor, tile_size: int) -> str:
+    """gsplat for CUDA tensors when it imports; on the CPU the compiled backend when built, else PyTorch (one warning)."""
+    if means.is_cuda:
+        return "gsplat" if gsplat_available() else "torch"
+    if means.dtype in (torch.float32, torch.float64) and tile_size in native.NATIVE_TILE_SIZES:
+        if native.native_available():
+            return "cpp"
+        native.warn_missing_once()
+    return "torch"
+
+
 def rasterize(
     means: torch.Tensor,
     quats: torch.Tensor,
@@ -760,14 +776,15 @@ def rasterize(
         K: (3, 3) intrinsics in pixels (not differentiated).
         width, height: image size in pixels.
         near, far: camera-z clipping planes in metres; Gaussians with centre z outside (near, far) are culled.
-        backend: "torch" (pure PyTorch, CPU or GPU), "gsplat" (CUDA + gsplat), or "auto" (gsplat when it
-            imports and the tensors are on CUDA, else torch).
+        backend: "cpp" (the compiled CPU backend, native.py; built by `make setup`), "torch" (pure PyTorch, CPU
+            or GPU, the reference), "gsplat" (CUDA + gsplat), or "auto" (gsplat when it imports and the tensors
+            are on CUDA; on the CPU cpp when it is built, else torch after one warning).
         background: optional (3,) colour composited behind the Gaussians (rgb += T_final * background).
         sh_degree: None for RGB colours, else 0..3.
-        tile_size, chunk_size, tile_group: torch backend tiling: tile side in pixels, Gaussians per compositing
-            chunk, tiles per batched chunk.
-        max_gaussians_per_tile: torch backend budget: the nearest this many Gaussians of each tile are kept.
-        exact_tile_test: torch backend: drop (tile, Gaussian) pairs whose alpha >= 1/255 ellipse misses the tile.
+        tile_size, chunk_size, tile_group: tiling: tile side in pixels (cpp: 8 or 16); torch backend only:
+            Gaussians per compositing chunk, tiles per batched chunk.
+        max_gaussians_per_tile: torch and cpp budget: the nearest this many Gaussians of each tile are kept.
+        exact_tile_test: torch and cpp: drop (tile, Gaussian) pairs whose alpha >= 1/255 ellipse misses the tile.
         collect_stats: torch backend: count evaluated / composited pairs in info (costs a little).
 
     Returns:
@@ -776,8 +793,10 @@ def rasterize(
             (gsplat's "ED"); the unnormalised sum_i w_i z_i is info["accumulated_depth"].
         alpha: (H, W) accumulated opacity 1 - T_final in [0, 1].
         info: dict with "backend", "radii" (N,) int64 pixel radius (0 = culled), "visible" (N,) bool,
-            "means2d" (V, 2) projected means of the visible Gaussians "visible_ids" (V,) (torch backend; call
-            ``info["means2d"].retain_grad()`` before backward for densification statistics), "depths" (V,),
+            "means2d" (V, 2) projected means of the visible Gaussians "visible_ids" (V,) (torch and cpp backends),
+            "packed" (V, 10) the rows the compositing differentiates (u, v, conic, opacity, rgb, z; call
+            ``info["packed"].retain_grad()`` before backward: its grad[:, :2] is the view-space positional gradient
+            that densification uses), "depths" (V,),
             "accumulated_depth" (H, W) and, for the torch backend, pair counts ("tile_pairs", "bbox_pairs",
             "dropped_pairs", and with collect_stats "evaluated_pairs", "composited_pairs").
     """
@@ -790,7 +809,7 @@ def rasterize(
     if tile_size < 1 or chunk_size < 1 or (tile_group is not None and tile_group < 1):
         raise ValueError("tile_size, chunk_size and tile_group must be >= 1")
     if backend == "auto":
-        backend = "gsplat" if means.is_cuda and gsplat_available() else "torch"
+        backend = _auto_backend(means, tile_size)
     if backend == "gsplat":
         if not means.is_cuda:
             raise ValueError("backend='gsplat' needs CUDA tensors; use backend='torch' on the CPU")
@@ -808,6 +827,12 @@ def rasterize(
                 "means2d": means.new_zeros(0, 2), "depths": means.new_zeros(0), "accumulated_depth": zeros,
                 "tile_pairs": 0, "bbox_pairs": 0, "dropped_pairs": 0}
         return rgb, zeros, zeros.clone(), info
+    if backend == "cpp":
+        if not native.native_available():
+            raise ValueError("backend='cpp' requested but the compiled rasterizer is not built: run "
+                             "`python -m scanfleet.stages.gaussians.build` (or `make setup`)")
+        return native.rasterize_native(means, quats, scales, opacities, colors, sh_degree, viewmat, K, width, height, near,
+                                       far, background, tile_size, max_gaussians_per_tile, exact_tile_test)
     if backend == "gsplat":
         return _rasterize_gsplat(means, quats, scales, opacities, colors, sh_degree, viewmat, K, width, height, near, far, background)
     return _rasterize_torch(means, quats, scales, opacities, colors, sh_degree, viewmat, K, width, height, near, far, background,
