@@ -58,11 +58,18 @@ def build_run_config(scene, robots, preset, seed, set_, config_file, trajectory=
     return build_config(preset, str(config_file) if config_file else None, overrides)
 
 
-@app.command()
-def scenes(export: Optional[str] = typer.Option(None, "--export", help="write this scene's ground-truth mesh and instance table"),
+scenes_app = typer.Typer(add_completion=False, help="List the built-in scenes, export one, or check a mesh.")
+app.add_typer(scenes_app, name="scenes")
+
+
+@scenes_app.callback(invoke_without_command=True)
+def scenes(ctx: typer.Context,
+           export: Optional[str] = typer.Option(None, "--export", help="write this scene's ground-truth mesh and instance table"),
            out: Path = typer.Option(Path("."), "--out", help="folder for --export"),
            seed: int = typer.Option(0, "--seed")) -> None:
     """List the built-in scenes, or export one's ground truth (mesh PLY and instances Parquet)."""
+    if ctx.invoked_subcommand is not None:
+        return
     _setup_logging(False)
     try:
         from scanfleet.datasets.scenes import list_scenes, load_scene
@@ -80,6 +87,38 @@ def scenes(export: Optional[str] = typer.Option(None, "--export", help="write th
             scene = load_scene(name, seed=seed)
             typer.echo(f"{name:10s} {scene.floor_area:6.1f} m^2  {len(scene.rooms):2d} rooms  "
                        f"{scene.instances_table().num_rows:3d} instances")
+    except ScanfleetError as exc:
+        _fail(exc)
+
+
+@scenes_app.command("check")
+def scenes_check(mesh: str = typer.Argument(..., help="a mesh file (PLY/OBJ/GLB, any supported layout) or a built-in scene name"),
+                 up_axis: str = typer.Option("auto", "--up-axis", help="z | y (Habitat) | auto (y for .glb/.gltf)"),
+                 scale: float = typer.Option(1.0, "--scale", help="metres per file unit (0.001 for millimetres)"),
+                 layout: str = typer.Option("auto", "--layout", help="auto | replica | habitat | scannet | sidefile"),
+                 picture: Optional[Path] = typer.Option(None, "--picture", help="top-down picture (default <name>_check.png here)"),
+                 verbose: bool = typer.Option(False, "--verbose", "-v")) -> None:
+    """Print a mesh's floor height, free and reachable floor area, rooms and instances per class; draw it top-down."""
+    _setup_logging(verbose)
+    try:
+        from scanfleet.config import SceneImportConfig
+        from scanfleet.datasets.scenes import load_scene
+        from scanfleet.datasets.scenes.check import check_scene
+        from scanfleet.plots import save_scene_check
+
+        options = SceneImportConfig(up_axis=up_axis, scale=scale, layout=layout)
+        try:
+            options.validate()
+        except ScanfleetError as exc:
+            raise ScanfleetError(str(exc).replace("scene_import.", "--").replace("_", "-")) from None
+        scene = load_scene(mesh, mesh_options=options)
+        report = check_scene(scene)
+        for line in report.lines():
+            typer.echo(line)
+        path = save_scene_check(scene, report, picture or Path(f"{scene.name}_check.png"))
+        typer.echo(f"picture      {path}")
+        if not report.usable:
+            raise typer.Exit(1)
     except ScanfleetError as exc:
         _fail(exc)
 

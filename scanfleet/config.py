@@ -117,6 +117,28 @@ class CaptureConfig:
 
 
 @dataclass(frozen=True)
+class SceneImportConfig:
+    """Reading a mesh file as the scene (Replica, HM3D / Habitat, ScanNet layouts or a side file; `scanfleet scenes check MESH`)."""
+
+    up_axis: str = "auto"
+    """The file's up axis: 'z', 'y' (Habitat, HM3D) or 'auto' (y for .glb/.gltf, whose standard is y up; z otherwise)."""
+    scale: float = 1.0
+    """Metres per file unit (0.001 for a mesh in millimetres)."""
+    layout: str = "auto"
+    """Where the labels are: 'auto' (found from the files beside the mesh), 'replica', 'habitat', 'scannet' or 'sidefile'."""
+    class_similarity: float = 0.75
+    """Cosine similarity (sentence encoder) at which a class name with no exact or synonym match takes its nearest
+    ScanNet200 label; below it the name is kept as open-vocabulary text."""
+
+    def validate(self) -> None:
+        _require(self.up_axis in ("auto", "z", "y"), f"scene_import.up_axis must be auto, z or y, not {self.up_axis!r}")
+        _require(self.scale > 0, "scene_import.scale must be a positive number of metres per file unit")
+        _require(self.layout in ("auto", "replica", "habitat", "scannet", "sidefile"),
+                 f"scene_import.layout must be auto, replica, habitat, scannet or sidefile, not {self.layout!r}")
+        _require(0.0 < self.class_similarity <= 1.0, "scene_import.class_similarity must be in (0, 1]")
+
+
+@dataclass(frozen=True)
 class ReplayConfig:
     """Replaying recorded robots (ROS1 .bag, ROS2 sqlite3/mcap folders) through the same iteration DAG."""
 
@@ -994,6 +1016,7 @@ class RunConfig:
     robot: RobotConfig = field(default_factory=RobotConfig)
     capture: CaptureConfig = field(default_factory=CaptureConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
+    scene_import: SceneImportConfig = field(default_factory=SceneImportConfig)
     ingest: IngestConfig = field(default_factory=IngestConfig)
     tsdf: TsdfConfig = field(default_factory=TsdfConfig)
     occupancy: OccupancyConfig = field(default_factory=OccupancyConfig)

@@ -257,7 +257,7 @@ def scripted_capture(config: RunConfig):
 
     cap = config.capture
     trajectory = load_trajectory(cap.trajectory, n_robots=config.robots) if cap.source == "trajectory" else None
-    scene = load_scene(config.scene, seed=config.seed)
+    scene = load_scene(config.scene, seed=config.seed, mesh_options=config.scene_import)
     if trajectory is None:
         trajectory = sweep_trajectory(scene, config.robots, cap, config.robot)
     if len(trajectory) == 0:
@@ -274,7 +274,7 @@ def planner_capture(config: RunConfig):
     from scanfleet.metrics import FreeSpaceOracle
     from scanfleet.stages.robots import start_viewpoints, validate_start_poses
 
-    scene = load_scene(config.scene, seed=config.seed)
+    scene = load_scene(config.scene, seed=config.seed, mesh_options=config.scene_import)
     starts = start_viewpoints(scene.start_poses(config.robots, config.robot.footprint_radius), config.robot, scene.floor_z)
     lo, hi = scene.bounds
     validate_start_poses(starts, lo, hi, config.robot, FreeSpaceOracle(scene).is_free, scene.floor_z)
@@ -293,7 +293,7 @@ def build_capture(config: RunConfig):
     rp = config.replay
     if not rp.paths:
         raise InputError("capture.source='replay' needs replay.paths (scanfleet replay PATH ...)")
-    scene = load_scene(config.scene, seed=config.seed) if config.scene else None
+    scene = load_scene(config.scene, seed=config.seed, mesh_options=config.scene_import) if config.scene else None
     capture, _, _ = bag_replay_capture(list(rp.paths), rp.frames_per_iteration or None, rp.iteration_seconds or None,
                                        rp.robots_from_namespaces, scene, rp.bag_config(), rp.estimate_start_transforms)
     return capture

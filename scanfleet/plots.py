@@ -99,3 +99,32 @@ def save_run_topdown(store, iterations: int, grid: OccupancyGrid, path: Path, fl
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+def save_scene_check(scene, check, path: Path) -> Path:
+    """Top-down picture of a scene check: the mesh's faces by height, the free floor, the reachable floor
+    (hatched by room) and the floor height, so a user sees whether robots have somewhere to go."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(8, 7))
+    c = scene.face_centroids
+    order = np.argsort(c[:, 2])
+    ax.scatter(c[order, 0], c[order, 1], c=c[order, 2], s=0.5, cmap="Greys", alpha=0.5, rasterized=True)
+    res = 0.05
+    ox, oy = check.origin
+    nx, ny = check.free_floor.shape
+    extent = (ox, ox + nx * res, oy, oy + ny * res)
+    ax.imshow(np.where(check.free_floor.T, 1.0, np.nan), origin="lower", extent=extent, cmap="Blues", vmin=0, vmax=2, alpha=0.5)
+    rooms = np.where(check.reachable & (check.room_map >= 0), check.room_map, -1).astype(float)
+    rooms[rooms < 0] = np.nan
+    if np.isfinite(rooms).any():
+        ax.imshow(rooms.T, origin="lower", extent=extent, cmap="tab10", alpha=0.45, interpolation="nearest")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(f"{check.name}: floor {check.floor_z:.2f} m, free {check.free_floor_area:.1f} m², "
+                 f"reachable {check.reachable_floor_area:.1f} m², {len(check.rooms)} rooms", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

@@ -291,7 +291,10 @@ def categories_from_instances_table(table) -> dict[int, str]:
     if id_col is None or label_col is None:
         raise InputError(f"the scene's instances table has columns {sorted(names)}; the sim detector needs an instance id "
                          "column (instance_id) and a category column (label)")
-    return {int(i): str(c) for i, c in zip(table.column(id_col).to_pylist(), table.column(label_col).to_pylist())}
+    pairs = zip(table.column(id_col).to_pylist(), table.column(label_col).to_pylist())
+    if "class_id" in names:  # class_id -1: an imported mesh's open-vocabulary name outside the vocabulary
+        pairs = ((i, c) for (i, c), k in zip(pairs, table.column("class_id").to_pylist()) if k is None or k >= 0)
+    return {int(i): str(c) for i, c in pairs}
 
 
 # -- clip -----------------------------------------------------------------------------------------

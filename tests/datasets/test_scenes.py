@@ -232,7 +232,8 @@ def test_mesh_errors(tmp_path):
     bad.write_text("face,inst\n0,1\n")
     with pytest.raises(InputError, match="face_index"):
         MeshScene.from_file(path, labels=bad)
-    bad.write_text("face_index,instance_id,category\n0,1,spaceship\n")
+    # a category outside ScanNet200 is kept as open-vocabulary text (tests/datasets/test_scene_import.py)
+    bad.write_text("face_index,instance_id,class_id\n0,1,9999\n")
     with pytest.raises(InputError, match="ScanNet200"):
         MeshScene.from_file(path, labels=bad)
     bad.write_text(f"face_index,instance_id,category\n{room.n_faces},1,chair\n")
@@ -271,7 +272,8 @@ def test_glb_and_obj_meshes(tmp_path):
     import open3d as o3d
 
     room = box_room(3.0, 2.0, texel_size=1.0)
-    _write_glb(tmp_path / "room.glb", room.vertices, room.triangles)
+    # glTF is y up: the file holds (x, z, -y), and the reader turns it back to z up
+    _write_glb(tmp_path / "room.glb", room.vertices[:, [0, 2, 1]] * np.array([1.0, 1.0, -1.0], np.float32), room.triangles)
     room.export_face_labels(tmp_path / "room.labels.parquet")  # picked up as the side file
     glb = load_scene(tmp_path / "room.glb")
     # same faces in the same order (the reader may renumber vertices)

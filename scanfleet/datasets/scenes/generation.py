@@ -127,8 +127,10 @@ def box_room(width: float = 4.0, depth: float = 3.0, texel_size: float = DEFAULT
     return generate_scene(spec, seed=seed, texel_size=texel_size)
 
 
-def load_scene(name_or_path, seed: int = 0, texel_size: float = DEFAULT_TEXEL_SIZE) -> Scene:
-    """A built-in scene by name (``list_scenes()``) or a user's mesh by path (PLY/OBJ/GLB, see MeshScene)."""
+def load_scene(name_or_path, seed: int = 0, texel_size: float = DEFAULT_TEXEL_SIZE, mesh_options=None) -> Scene:
+    """A built-in scene by name (``list_scenes()``) or a user's mesh by path (PLY/OBJ/GLB, see MeshScene).
+
+    mesh_options: a ``SceneImportConfig`` (up axis, scale, layout, class similarity) for a mesh; None: its defaults."""
     if isinstance(name_or_path, Scene):
         return name_or_path
     key = str(name_or_path)
@@ -136,6 +138,9 @@ def load_scene(name_or_path, seed: int = 0, texel_size: float = DEFAULT_TEXEL_SI
         return generate_scene(SCENE_SPECS[key], seed=seed, texel_size=texel_size)
     path = Path(key)
     if path.suffix.lower() in MESH_SUFFIXES or path.exists():
-        return MeshScene.from_file(path)
+        if mesh_options is None:
+            return MeshScene.from_file(path)
+        return MeshScene.from_file(path, up_axis=mesh_options.up_axis, scale=mesh_options.scale,
+                                   layout=mesh_options.layout, similarity=mesh_options.class_similarity)
     raise InputError(f"unknown scene '{key}': use one of {', '.join(list_scenes())} or a path to a "
                      f"{'/'.join(s.lstrip('.').upper() for s in MESH_SUFFIXES[:3])} mesh")

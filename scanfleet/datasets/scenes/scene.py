@@ -30,12 +30,16 @@ MIN_ROOM_SIDE = 2.0  # m, centre line to centre line
 
 @dataclass(frozen=True)
 class InstanceInfo:
-    """One instance: id (>= 1), ScanNet200 category and class_id, room index (-1: none or several)."""
+    """One instance: id (>= 1), ScanNet200 category and class_id, room index (-1: none or several).
+
+    For an imported mesh, name is the class name as the file wrote it; a name with no ScanNet200 label
+    keeps that text as its category, with class_id -1 (see ``class_map``)."""
 
     instance_id: int
     category: str
     class_id: int
     room: int = -1
+    name: str = ""
 
 
 @dataclass(frozen=True)
