@@ -69,6 +69,22 @@ class ReplayCapture:
         return viewpoints_table(np.array([f.robot for f in group], np.int32), np.stack([f.pose for f in group]),
                                 np.array([f.time_ns for f in group], np.int64))
 
+    def record(self, store) -> None:
+        """Write the start transforms chosen to the manifest and draw the robots' odometry in the world
+        (final/replay_start_transforms.png)."""
+        from scanfleet.plots import save_replay_starts
+
+        starts = getattr(self, "start_transforms", None)
+        if not starts:
+            return
+        store.update_manifest(replay_start_transforms=starts)
+        tracks: dict[int, list[np.ndarray]] = {}
+        for group in self.groups:
+            for f in group:
+                tracks.setdefault(int(f.robot), []).append(f.pose[:3, 3])
+        save_replay_starts(store.final_dir / "replay_start_transforms.png", {r: np.stack(p) for r, p in tracks.items()},
+                           starts, title=store.run_id)
+
     def frames(self, iteration: int, views: pa.Table, first_frame_index: int) -> list[Frame]:
         out = []
         for offset, f in enumerate(self.groups[iteration]):
@@ -90,18 +106,20 @@ def recorded_bounds(frames: list[Frame], margin: float = 0.5, stride: int = 8) -
 
 
 def bag_replay_capture(paths: list[str], frames_per_iteration: int | None, iteration_seconds: float | None,
-                       robots_from_namespaces: bool = False, scene=None, bag_config=None, estimate_starts: bool = False):
-    """A ReplayCapture over ROS bags, with the read report (and ICP residuals when start poses are estimated)."""
-    from scanfleet.datasets.bags import BagFrameSource, estimate_start_transforms, group_frames
+                       robots_from_namespaces: bool = False, scene=None, bag_config=None, estimate_starts: bool = False,
+                       icp_limits: tuple[float, float, float] = (0.6, 0.03, 0.4)):
+    """A ReplayCapture over ROS bags, with the read report and the start transforms chosen (ICP-checked when estimated).
+
+    icp_limits: least fitness, largest point-to-plane RMSE (m) and least overlap an ICP start must reach."""
+    from scanfleet.datasets.bags import BagFrameSource, group_frames
+    from scanfleet.datasets.bags.start_transforms import resolve_start_transforms
 
     source = BagFrameSource(paths if len(paths) > 1 else paths[0], bag_config, robots_from_namespaces=robots_from_namespaces)
-    residuals = {}
-    if estimate_starts:
-        estimates = estimate_start_transforms(source)
-        source = source.with_start_transforms({r: e.transform for r, e in estimates.items()})
-        residuals = {r: {"fitness": e.fitness, "plane_rmse_m": e.plane_rmse, "inlier_rmse_m": e.inlier_rmse} for r, e in estimates.items()}
-        for r, res in residuals.items():
-            log.info("robot %d start transform by ICP: fitness %.2f, point-to-plane RMSE %.3f m", r, res["fitness"], res["plane_rmse_m"])
+    source, starts = resolve_start_transforms(source, estimate_starts, *icp_limits)
+    for record in starts:
+        log.info("robot %d%s start (world <- odom) from %s: %s", record["robot"],
+                 f" ({record['namespace']})" if record["namespace"] else "", record["source"],
+                 ", ".join(f"{v:.3f}" for v in record["start"]))
     frames = source.frames()
     log.info("read %d frames: %s", len(frames), source.report.summary())
     groups = list(group_frames(frames, iteration_seconds=iteration_seconds, frames_per_iteration=frames_per_iteration))
@@ -110,8 +128,11 @@ def bag_replay_capture(paths: list[str], frames_per_iteration: int | None, itera
               "mtime_ns": Path(p).stat().st_mtime_ns} for p in paths]
     identity = {"kind": "bag", "bags": stats, "config": repr(bag_config), "namespaces": robots_from_namespaces,
                 "frames_per_iteration": frames_per_iteration, "iteration_seconds": iteration_seconds,
-                "estimated_starts": residuals}
-    return ReplayCapture(groups, identity, scene), source.report, residuals
+                "start_transforms": starts}
+    capture = ReplayCapture(groups, identity, scene)
+    capture.start_transforms = starts
+    residuals = {r["robot"]: {k: r[k] for k in ("fitness", "plane_rmse_m", "overlap") if k in r} for r in starts if "fitness" in r}
+    return capture, source.report, residuals
 
 
 class PlannerCapture:

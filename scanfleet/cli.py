@@ -170,6 +170,10 @@ def replay(paths: List[Path] = typer.Argument(..., help="ROS1 .bag files or ROS2
            frames_per_iteration: int = typer.Option(40, "--frames-per-iteration", help="frames over all robots per iteration (0: by time)"),
            iteration_seconds: float = typer.Option(0.0, "--iteration-seconds", help="seconds of recording per iteration"),
            estimate_starts: bool = typer.Option(False, "--estimate-start-transforms", help="place robots by ICP of their first depth frames"),
+           robot_start: Optional[List[str]] = typer.Option(None, "--robot-start", help="NS=x,y,z,yaw_deg or NS=tx,ty,tz,qw,qx,qy,qz: "
+                                                            "a robot's start transform world <- odom (repeatable; see [[replay.robots]])"),
+           robot_extrinsic: Optional[List[str]] = typer.Option(None, "--robot-extrinsic", help="NS=tx,ty,tz,qw,qx,qy,qz: a robot's "
+                                                                "T265 -> camera extrinsic (repeatable)"),
            scene: Optional[str] = typer.Option("", "--scene", help="ground truth to measure against (for simulated recordings)"),
            preset: str = PresetOpt, out: Path = OutOpt, seed: Optional[int] = SeedOpt, set_: Optional[List[str]] = SetOpt,
            config: Optional[Path] = ConfigOpt, run_id: Optional[str] = typer.Option(None, "--run-id"),
@@ -187,6 +191,10 @@ def replay(paths: List[Path] = typer.Argument(..., help="ROS1 .bag files or ROS2
         base = build_run_config(None, None, preset, seed, set_, config)
         cfg = replay_config([str(p) for p in paths], base.to_dict(), robots_from_namespaces, frames_per_iteration, scene or "")
         cfg = apply_overrides(cfg, {"replay.iteration_seconds": iteration_seconds, "replay.estimate_start_transforms": estimate_starts})
+        if robot_start or robot_extrinsic:
+            from scanfleet.config import robots_with_cli_entries
+
+            cfg = apply_overrides(cfg, {"replay.robots": robots_with_cli_entries(cfg.replay.robots, robot_start or [], robot_extrinsic or [])})
         run_id = run_id or replay_run_id([str(p) for p in paths], cfg)
         result = _run(cfg, out, run_id, False, no_prefect, viewer, viewer_save)
     except ScanfleetError as exc:

@@ -139,6 +139,44 @@ class SceneImportConfig:
 
 
 @dataclass(frozen=True)
+class ReplayRobotConfig:
+    """One recorded robot (a `[[replay.robots]]` table): its namespace, where its odometry frame sits in the world,
+    and its T265 -> camera extrinsic."""
+
+    namespace: str = ""
+    """Topic namespace of the robot (`/tb0`); empty for topics at the root (one robot per bag)."""
+    robot: int = -1
+    """Robot id; -1: the namespace's trailing number (robots_from_namespaces) or the entry's position."""
+    start: tuple[float, ...] = (0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
+    """Start transform world <- odom (where the T265 was at power-on): tx, ty, tz, qw, qx, qy, qz (metres), or
+    x, y, z, yaw_deg for a ground robot."""
+    t265_to_camera: tuple[float, ...] = ()
+    """Extrinsic T265 pose frame <- colour camera, tx, ty, tz, qw, qx, qy, qz; empty: replay.t265_to_camera."""
+
+    def start_matrix(self):
+        """The 4x4 start transform."""
+        import numpy as np
+
+        from scanfleet.geometry import pose_from_translation_quat
+
+        s = [float(v) for v in self.start]
+        if len(s) == 4:
+            yaw = np.radians(s[3])
+            return pose_from_translation_quat(np.array(s[:3]), np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]))
+        return pose_from_translation_quat(np.array(s[:3]), np.array(s[3:]))
+
+    def validate(self) -> None:
+        _require(len(self.start) in (4, 7), f"replay.robots[{self.namespace or self.robot}].start needs 7 numbers "
+                 "(tx, ty, tz, qw, qx, qy, qz) or 4 (x, y, z, yaw_deg)")
+        _require(len(self.t265_to_camera) in (0, 7), f"replay.robots[{self.namespace or self.robot}].t265_to_camera needs "
+                 "7 numbers: tx, ty, tz, qw, qx, qy, qz")
+        for name, q in (("start", self.start[3:] if len(self.start) == 7 else ()), ("t265_to_camera", self.t265_to_camera[3:])):
+            norm = sum(float(x) ** 2 for x in q) ** 0.5
+            _require(not q or abs(norm - 1.0) < 1e-3, f"replay.robots[{self.namespace or self.robot}].{name}: the quaternion "
+                     f"{tuple(q)} is not unit length (norm {norm:.4f}); normalise it")
+
+
+@dataclass(frozen=True)
 class ReplayConfig:
     """Replaying recorded robots (ROS1 .bag, ROS2 sqlite3/mcap folders) through the same iteration DAG."""
 
@@ -161,8 +199,26 @@ class ReplayConfig:
     ROS-body-to-optical axis change with zero offset: measure your mount."""
     undistort: bool = True
     """Undistort colour and depth on ingest when camera_info carries distortion."""
+    robots: tuple[ReplayRobotConfig, ...] = ()
+    """Per-robot start transforms and extrinsics: `[[replay.robots]]` tables in a TOML/JSON config (namespace, start,
+    t265_to_camera) or `--robot-start NS=...` on the command line. With estimate_start_transforms they are ICP's initial
+    guesses."""
+    icp_min_fitness: float = 0.6
+    """ICP start estimation: least share of a robot's points with a match within 0.25 m, else the run stops."""
+    icp_max_rmse_m: float = 0.03
+    """ICP start estimation: largest point-to-plane RMSE (metres) of those matches, else the run stops."""
+    icp_min_overlap: float = 0.4
+    """ICP start estimation: least share of a robot's points within 0.1 m of the reference after alignment."""
 
     def validate(self) -> None:
+        for r in self.robots:
+            r.validate()
+        ids = [r.robot for r in self.robots if r.robot >= 0]
+        _require(len(set(ids)) == len(ids), f"replay.robots has duplicate robot ids {ids}")
+        names = [r.namespace for r in self.robots if r.namespace]
+        _require(len(set(names)) == len(names), f"replay.robots has duplicate namespaces {names}")
+        _require(0 <= self.icp_min_fitness <= 1 and 0 <= self.icp_min_overlap <= 1 and self.icp_max_rmse_m > 0,
+                 "replay.icp_min_fitness and icp_min_overlap must be in [0, 1], icp_max_rmse_m positive")
         _require(self.frames_per_iteration >= 0, "replay.frames_per_iteration must be >= 0")
         _require(self.frames_per_iteration > 0 or self.iteration_seconds > 0,
                  "replay needs frames_per_iteration > 0 or iteration_seconds > 0")
@@ -173,8 +229,16 @@ class ReplayConfig:
         """The bag reader's settings."""
         from scanfleet.datasets.bag_config import BagConfig, Extrinsic
 
+        from scanfleet.datasets.bag_config import RobotBagConfig
+
         t = self.t265_to_camera
-        return BagConfig(robots_from_namespaces=self.robots_from_namespaces, t265_to_camera=Extrinsic(tuple(t[:3]), tuple(t[3:])),
+        robots = tuple(RobotBagConfig(robot=r.robot if r.robot >= 0 or self.robots_from_namespaces else k,
+                                      namespace=r.namespace, start=Extrinsic.from_matrix(r.start_matrix()),
+                                      t265_to_camera=(Extrinsic(tuple(r.t265_to_camera[:3]), tuple(r.t265_to_camera[3:]))
+                                                      if r.t265_to_camera else None))
+                       for k, r in enumerate(self.robots))
+        return BagConfig(robots=robots, robots_from_namespaces=self.robots_from_namespaces,
+                         t265_to_camera=Extrinsic(tuple(t[:3]), tuple(t[3:])),
                          color_depth_tolerance_s=self.color_depth_tolerance_s, pose_tolerance_s=self.pose_tolerance_s,
                          undistort=self.undistort)
 
@@ -1119,6 +1183,18 @@ def _coerce(value: Any, target: Any, key: str) -> Any:
         if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):
             return None
         return _coerce(value, args[0], key)
+    if isinstance(target, type) and dataclasses.is_dataclass(target):  # a table, e.g. one [[replay.robots]] entry
+        if isinstance(value, target):
+            return value
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key}: expected a table of {', '.join(f.name for f in fields(target))}, not {value!r}")
+        names = [f.name for f in fields(target)]
+        result = target()
+        for name, item in value.items():
+            if name not in names:
+                raise ConfigError(f"unknown key {name!r} in {key}" + _suggest(name, names))
+            result = replace(result, **{name: _coerce(item, _resolve_type(target, name), f"{key}.{name}")})
+        return result
     if origin is tuple:
         if isinstance(value, str):  # "a,b" or "[a, b]" / "(a, b)" as typed on a command line
             text = value.strip()
@@ -1240,6 +1316,26 @@ def load_config_file(path: str | Path) -> dict[str, Any]:
         return _flatten(data)
     except RecursionError:
         raise ConfigError(f"config file {path} is nested too deeply; config keys are at most section.sub.key") from None
+
+
+def robots_with_cli_entries(robots: tuple[ReplayRobotConfig, ...], starts: list[str], extrinsics: list[str]) -> list[dict]:
+    """replay.robots with `--robot-start NS=...` / `--robot-extrinsic NS=...` applied (a namespace's entry is updated or added)."""
+    entries = [dataclasses.asdict(r) for r in robots]
+
+    def entry(namespace: str) -> dict:
+        for e in entries:
+            if e["namespace"].strip("/") == namespace.strip("/"):
+                return e
+        entries.append(dataclasses.asdict(ReplayRobotConfig(namespace=namespace)))
+        return entries[-1]
+
+    for option, items, key in (("--robot-start", starts, "start"), ("--robot-extrinsic", extrinsics, "t265_to_camera")):
+        for item in items:
+            if "=" not in item:
+                raise ConfigError(f"{option} {item!r}: expected NAMESPACE=numbers, for example {option} /tb1=2.0,0.5,0,90")
+            namespace, numbers = item.split("=", 1)
+            entry(namespace.strip())[key] = _coerce(numbers, tuple[float, ...], option)
+    return entries
 
 
 def build_config(preset: str = "default", config_file: str | None = None, overrides: dict[str, Any] | None = None) -> RunConfig:

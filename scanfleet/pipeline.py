@@ -295,7 +295,8 @@ def build_capture(config: RunConfig):
         raise InputError("capture.source='replay' needs replay.paths (scanfleet replay PATH ...)")
     scene = load_scene(config.scene, seed=config.seed, mesh_options=config.scene_import) if config.scene else None
     capture, _, _ = bag_replay_capture(list(rp.paths), rp.frames_per_iteration or None, rp.iteration_seconds or None,
-                                       rp.robots_from_namespaces, scene, rp.bag_config(), rp.estimate_start_transforms)
+                                       rp.robots_from_namespaces, scene, rp.bag_config(), rp.estimate_start_transforms,
+                                       (rp.icp_min_fitness, rp.icp_max_rmse_m, rp.icp_min_overlap))
     return capture
 
 
@@ -315,6 +316,8 @@ def run_reconstruction(config: RunConfig, out_dir: str | Path = "runs", run_id: 
     capture = capture or build_capture(config)
     store = open_run(config, out_dir, run_id, resume)
     ctx = RunContext(config, store, capture)
+    if hasattr(capture, "record"):  # a replay: the start transforms chosen, in the manifest and a picture
+        capture.record(store)
     if ctx.scene is not None:
         _write_scene_tables(ctx)
     maps = new_maps(ctx)

@@ -128,3 +128,38 @@ def save_scene_check(scene, check, path: Path) -> Path:
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def save_replay_starts(path: Path, tracks: dict, starts: list[dict], title: str = "") -> Path:
+    """Top-down picture of recorded robots in the world: each robot's camera path (odometry placed by its start
+    transform, robot r in colour C<r>) and its start frame (world <- odom) with its x axis, labelled with where
+    the transform came from (config, identity default, ICP with its fitness)."""
+    from scanfleet.geometry import pose_from_translation_quat
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(7, 6))
+    for record in starts:
+        r = int(record["robot"])
+        colour = f"C{r % 10}"
+        xyz = tracks.get(r)
+        if xyz is not None and len(xyz):
+            ax.plot(xyz[:, 0], xyz[:, 1], "-", color=colour, lw=1.2)
+            ax.plot(xyz[-1, 0], xyz[-1, 1], "s", color=colour, ms=4)
+        s = record["start"]
+        start = pose_from_translation_quat(np.array(s[:3]), np.array(s[3:]))
+        x_axis = start[:3, 0]
+        label = f"robot {r}{' ' + record['namespace'] if record.get('namespace') else ''}: {record['source']}"
+        if "fitness" in record:
+            label += f" (fitness {record['fitness']:.2f}, RMSE {100 * record['plane_rmse_m']:.1f} cm, overlap {record['overlap']:.2f})"
+        ax.plot(start[0, 3], start[1, 3], "o", color=colour, ms=7, label=label)
+        ax.arrow(start[0, 3], start[1, 3], 0.4 * x_axis[0], 0.4 * x_axis[1], color=colour, width=0.02, length_includes_head=True)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.legend(fontsize=7, loc="best")
+    ax.set_title(f"{title}: start transforms (o, arrow: odometry x axis) and camera paths", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -15,7 +15,7 @@ x forward, y left, z up), starting at its power-on pose. The camera pose in the 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -81,7 +81,7 @@ class RobotBagConfig:
     """Where one robot's messages are in a bag and where its odometry frame sits in the world."""
 
     robot: int = 0
-    """Robot id given to this robot's frames."""
+    """Robot id given to this robot's frames; -1 (with a namespace): the id found for the namespace."""
     namespace: str = ""
     """Topic namespace of this robot, e.g. `/tb0`; empty for topics at the root."""
     topics: TopicMap = field(default_factory=TopicMap)
@@ -126,7 +126,7 @@ class BagConfig:
         if namespace is not None:
             for entry in self.robots:
                 if _norm_ns(entry.namespace) == _norm_ns(namespace):
-                    return entry
+                    return entry if entry.robot >= 0 else replace(entry, robot=robot)  # -1: the id found for the namespace
             return RobotBagConfig(robot=robot, namespace=namespace, topics=self.topics)
         for entry in self.robots:
             if entry.robot == robot:
@@ -146,7 +146,7 @@ class BagConfig:
         if self.default_typestore not in ("auto", "ros1_noetic", "ros2_humble"):
             raise ConfigError(f"bags.default_typestore {self.default_typestore!r} is not one of auto, ros1_noetic, ros2_humble")
         self.t265_to_camera.validate("bags.t265_to_camera")
-        ids = [r.robot for r in self.robots]
+        ids = [r.robot for r in self.robots if r.robot >= 0]
         if len(set(ids)) != len(ids):
             raise ConfigError(f"bags.robots has duplicate robot ids {ids}; give each robot its own id")
         for r in self.robots:

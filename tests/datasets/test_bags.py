@@ -16,6 +16,8 @@ from scanfleet.datasets.bags import (
     CameraModel,
     Undistorter,
     discover_namespaces,
+    StartTransformError,
+    check_start_estimates,
     estimate_start_transforms,
     group_frames,
     undistort_normalized,
@@ -358,6 +360,8 @@ def test_estimate_start_transforms_recovers_an_offset(tmp_path):
     assert np.abs(est[1].transform[:3, 3] - true_start[:3, 3]).max() < 0.01
     assert np.abs(est[1].transform[:3, :3] - true_start[:3, :3]).max() < 0.01
     assert est[1].fitness > 0.8 and est[1].plane_rmse < 0.01 and est[1].inlier_rmse < 0.06
+    assert est[1].overlap > 0.8 and est[1].trustworthy(0.6, 0.03, 0.4) == []  # passes the checks a replay applies
+    check_start_estimates(est, 0.6, 0.03, 0.4)
     fixed = source.with_start_transforms({r: e.transform for r, e in est.items()}).frames()
     for a, b in zip(fixed, frames):
         assert np.abs(a.pose[:3, 3] - b.pose[:3, 3]).max() < 0.05
@@ -367,3 +371,26 @@ def test_estimate_start_transforms_recovers_an_offset(tmp_path):
                           + [np.stack(np.meshgrid(np.linspace(-3, 3, 60), [y], np.linspace(0, 2.6, 26), indexing="ij"), -1).reshape(-1, 3) for y in (-2.5, 2.5)])
     est_map = estimate_start_transforms(source, reference_points=room, frames_per_robot=3, max_correspondence_m=0.3, stride=1)
     assert not est_map[0].reference and np.abs(est_map[1].transform[:3, 3] - true_start[:3, 3]).max() < 0.03
+
+
+def test_a_poor_icp_start_stops_with_what_to_pass_instead(tmp_path):
+    """Robot 1 started 45 degrees turned and 1.5 m away, looking at the other end of the room: ICP from identity
+    cannot place it, and says so."""
+    intr = Intrinsics.from_fov(96, 72, 90.0, 70.0)
+    frames = []
+    for r in (0, 1):
+        for i in range(3):
+            pose = viewpoint_to_pose(-0.5 + 0.3 * i + 0.2 * r, -0.3 * r, 1.0, 0.5 + 0.3 * i + np.pi * r, -0.2)
+            rgb, depth = render_room(pose, intr)
+            frames.append(Frame(r, 1_000_000_000 + i * 100_000_000 + r * 1_000_000, pose, intr, rgb, depth))
+    frames.sort(key=lambda f: (f.time_ns, f.robot))
+    true_start = pose_from_translation_quat(np.array([1.5, -0.8, 0.0]), np.array([np.cos(np.pi / 8), 0, 0, np.sin(np.pi / 8)]))
+    write_cfg = BagConfig(robots=(RobotBagConfig(0, "/tb0"), RobotBagConfig(1, "/tb1", start=Extrinsic.from_matrix(true_start))))
+    path = write_bag(frames, tmp_path / "far.bag", config=write_cfg)
+    source = BagFrameSource(path, robots_from_namespaces=True)
+    est = estimate_start_transforms(source, frames_per_robot=3, voxel_size=0.05, stride=1)
+    assert est[1].trustworthy(0.6, 0.03, 0.4)
+    with pytest.raises(StartTransformError) as info:
+        check_start_estimates(est, 0.6, 0.03, 0.4, {0: "/tb0", 1: "/tb1"})
+    message = str(info.value)
+    assert "robot 1 (/tb1)" in message and "[[replay.robots]]" in message and "--robot-start /tb1=" in message

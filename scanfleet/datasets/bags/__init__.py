@@ -35,10 +35,15 @@ from scanfleet.datasets.bags.camera import (
 )
 from scanfleet.datasets.bags.decoding import COLOR_ENCODINGS, DEPTH_ENCODINGS, decode_color, decode_depth
 from scanfleet.datasets.bags.source import BagFrameSource, PoseTrack, ReadReport, discover_namespaces, group_frames
-from scanfleet.datasets.bags.start_transforms import StartTransformEstimate, estimate_start_transforms
+from scanfleet.datasets.bags.start_transforms import (
+    StartTransformError,
+    StartTransformEstimate,
+    check_start_estimates,
+    estimate_start_transforms,
+)
 
 __all__ = [
     "COLOR_ENCODINGS", "DEPTH_ENCODINGS", "DISTORTION_MODELS", "BagFrameSource", "CameraModel", "PoseTrack",
-    "ReadReport", "StartTransformEstimate", "Undistorter", "camera_model_from_msg", "decode_color", "decode_depth",
+    "ReadReport", "StartTransformError", "StartTransformEstimate", "check_start_estimates", "Undistorter", "camera_model_from_msg", "decode_color", "decode_depth",
     "discover_namespaces", "distort_normalized", "estimate_start_transforms", "group_frames", "undistort_normalized",
 ]
