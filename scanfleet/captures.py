@@ -51,21 +51,37 @@ class ScriptedCapture:
 class ReplayCapture:
     """Recorded frames grouped into iterations in time order; the views are the recorded poses."""
 
-    def __init__(self, groups: list[list[Frame]], identity: dict[str, Any], scene=None, margin: float = 0.5):
+    def __init__(self, groups, identity: dict[str, Any], scene=None, margin: float = 0.5, bounds: np.ndarray | None = None):
+        """groups: a list of frame lists, or a BackgroundGroups being read (then bounds, or a scene, must be given)."""
+        self._identity = json.dumps(identity, sort_keys=True, default=str)
+        self.scene = scene
+        if hasattr(groups, "get"):  # read in the background: the first iterations run while the rest is decoded
+            self.groups = groups
+            self.bounds = scene.bounds if scene is not None else np.asarray(bounds, float)
+            return
         if not groups or not any(groups):
             raise InputError("the recording has no usable frames (see the read report above)")
         self.groups = [g for g in groups if g]
-        self._identity = json.dumps(identity, sort_keys=True, default=str)
-        self.scene = scene
         self.bounds = scene.bounds if scene is not None else recorded_bounds([f for g in self.groups for f in g], margin)
 
     def identity(self) -> str:
         return self._identity
 
+    def _group(self, iteration: int) -> list[Frame] | None:
+        if hasattr(self.groups, "get"):
+            group = self.groups.get(iteration)
+            if group is None and iteration == 0:
+                raise InputError("the recording has no usable frames (see the read report above)")
+            return group
+        return self.groups[iteration] if iteration < len(self.groups) else None
+
     def views(self, iteration: int) -> pa.Table | None:
-        if iteration >= len(self.groups):
+        group = self._group(iteration)
+        if group is None:
+            draw = self.__dict__.pop("_draw_at_end", None)
+            if draw is not None:
+                draw(self.groups.all())
             return None
-        group = self.groups[iteration]
         return viewpoints_table(np.array([f.robot for f in group], np.int32), np.stack([f.pose for f in group]),
                                 np.array([f.time_ns for f in group], np.int64))
 
@@ -78,16 +94,23 @@ class ReplayCapture:
         if not starts:
             return
         store.update_manifest(replay_start_transforms=starts)
-        tracks: dict[int, list[np.ndarray]] = {}
-        for group in self.groups:
-            for f in group:
-                tracks.setdefault(int(f.robot), []).append(f.pose[:3, 3])
-        save_replay_starts(store.final_dir / "replay_start_transforms.png", {r: np.stack(p) for r, p in tracks.items()},
-                           starts, title=store.run_id)
+
+        def draw(groups) -> None:
+            tracks: dict[int, list[np.ndarray]] = {}
+            for group in groups:
+                for f in group:
+                    tracks.setdefault(int(f.robot), []).append(f.pose[:3, 3])
+            save_replay_starts(store.final_dir / "replay_start_transforms.png", {r: np.stack(p) for r, p in tracks.items()},
+                               starts, title=store.run_id)
+
+        if hasattr(self.groups, "get"):
+            self._draw_at_end = draw  # once the background reader has read every frame (views() returns None)
+        else:
+            draw(self.groups)
 
     def frames(self, iteration: int, views: pa.Table, first_frame_index: int) -> list[Frame]:
         out = []
-        for offset, f in enumerate(self.groups[iteration]):
+        for offset, f in enumerate(self._group(iteration)):
             out.append(Frame(f.robot, f.time_ns, f.pose, f.intrinsics, f.rgb, f.depth, f.instance, first_frame_index + offset))
         return out
 
@@ -107,11 +130,16 @@ def recorded_bounds(frames: list[Frame], margin: float = 0.5, stride: int = 8) -
 
 def bag_replay_capture(paths: list[str], frames_per_iteration: int | None, iteration_seconds: float | None,
                        robots_from_namespaces: bool = False, scene=None, bag_config=None, estimate_starts: bool = False,
-                       icp_limits: tuple[float, float, float] = (0.6, 0.03, 0.4)):
+                       icp_limits: tuple[float, float, float] = (0.6, 0.03, 0.4), width_limit: int = 0,
+                       keyframes: tuple[float, float] = (0.0, 0.0), background: bool = False):
     """A ReplayCapture over ROS bags, with the read report and the start transforms chosen (ICP-checked when estimated).
 
-    icp_limits: least fitness, largest point-to-plane RMSE (m) and least overlap an ICP start must reach."""
+    icp_limits: least fitness, largest point-to-plane RMSE (m) and least overlap an ICP start must reach; width_limit:
+    frames wider than this are downscaled (0: never); keyframes: (metres, degrees) a robot must move or turn for its
+    next frame to be replayed; background: read the bag in a thread while the first iterations run."""
     from scanfleet.datasets.bags import BagFrameSource, group_frames
+    from scanfleet.datasets.bags.background import BackgroundGroups
+    from scanfleet.datasets.bags.keyframes import downscale_factor, downscale_frame, motion_keyframes
     from scanfleet.datasets.bags.start_transforms import resolve_start_transforms
 
     source = BagFrameSource(paths if len(paths) > 1 else paths[0], bag_config, robots_from_namespaces=robots_from_namespaces)
@@ -120,19 +148,38 @@ def bag_replay_capture(paths: list[str], frames_per_iteration: int | None, itera
         log.info("robot %d%s start (world <- odom) from %s: %s", record["robot"],
                  f" ({record['namespace']})" if record["namespace"] else "", record["source"],
                  ", ".join(f"{v:.3f}" for v in record["start"]))
-    frames = source.frames()
-    log.info("read %d frames: %s", len(frames), source.report.summary())
-    groups = list(group_frames(frames, iteration_seconds=iteration_seconds, frames_per_iteration=frames_per_iteration))
+    counts: dict[str, int] = {}
+
+    def frames():
+        for f in motion_keyframes(source, keyframes[0], keyframes[1], counts):
+            yield downscale_frame(f, downscale_factor(f.intrinsics.width, width_limit))
+        log.info("read %d frames (%d replayed as keyframes, %d dropped as too close to the last): %s",
+                 counts.get("kept", 0) + counts.get("dropped", 0), counts.get("kept", 0), counts.get("dropped", 0),
+                 source.report.summary())
+
+    groups = group_frames(frames(), iteration_seconds=iteration_seconds, frames_per_iteration=frames_per_iteration)
     stats = [{"path": str(Path(p).resolve()), "size": Path(p).stat().st_size if Path(p).is_file() else
               sum(q.stat().st_size for q in Path(p).rglob("*") if q.is_file()),
               "mtime_ns": Path(p).stat().st_mtime_ns} for p in paths]
     identity = {"kind": "bag", "bags": stats, "config": repr(bag_config), "namespaces": robots_from_namespaces,
                 "frames_per_iteration": frames_per_iteration, "iteration_seconds": iteration_seconds,
-                "start_transforms": starts}
-    capture = ReplayCapture(groups, identity, scene)
+                "start_transforms": starts, "width_limit": width_limit, "keyframes": list(keyframes)}
+    if background:
+        bounds = None if scene is not None else odometry_bounds(source.camera_tracks())
+        capture = ReplayCapture(BackgroundGroups(groups), identity, scene, bounds=bounds)
+    else:
+        capture = ReplayCapture(list(groups), identity, scene)
     capture.start_transforms = starts
     residuals = {r["robot"]: {k: r[k] for k in ("fitness", "plane_rmse_m", "overlap") if k in r} for r in starts if "fitness" in r}
     return capture, source.report, residuals
+
+
+def odometry_bounds(tracks: dict, reach: float = 4.0, below: float = 1.5, above: float = 2.0) -> np.ndarray:
+    """(2, 3) box for a recording read in the background (its depth is not known yet): the camera positions from
+    odometry, widened by `reach` metres sideways, `below` down and `above` up."""
+    positions = np.concatenate([poses[:, :3, 3] for _, poses in tracks.values() if len(poses)])
+    lo, hi = positions.min(axis=0), positions.max(axis=0)
+    return np.stack([lo - np.array([reach, reach, below]), hi + np.array([reach, reach, above])])
 
 
 class PlannerCapture:

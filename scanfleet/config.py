@@ -209,6 +209,16 @@ class ReplayConfig:
     """ICP start estimation: largest point-to-plane RMSE (metres) of those matches, else the run stops."""
     icp_min_overlap: float = 0.4
     """ICP start estimation: least share of a robot's points within 0.1 m of the reference after alignment."""
+    image_width_limit: int = 160
+    """Frames wider than this are downscaled by an integer factor on reading (640 x 480 -> 160 x 120; block-mean colour,
+    block-median depth), the resolution the maps' defaults are tuned for; 0 keeps the recorded resolution."""
+    keyframe_translation_m: float = 0.1
+    """A robot's frame is replayed when its camera moved at least this far since its last replayed frame (or turned
+    keyframe_rotation_deg); both 0 replay every frame."""
+    keyframe_rotation_deg: float = 10.0
+    """See keyframe_translation_m: the turn, degrees, that makes a frame a keyframe."""
+    background_read: bool = True
+    """Read and decode the recording in a background thread while the first iterations run."""
 
     def validate(self) -> None:
         for r in self.robots:
@@ -217,6 +227,9 @@ class ReplayConfig:
         _require(len(set(ids)) == len(ids), f"replay.robots has duplicate robot ids {ids}")
         names = [r.namespace for r in self.robots if r.namespace]
         _require(len(set(names)) == len(names), f"replay.robots has duplicate namespaces {names}")
+        _require(self.image_width_limit >= 0, "replay.image_width_limit must be >= 0 pixels (0: no downscaling)")
+        _require(self.keyframe_translation_m >= 0 and self.keyframe_rotation_deg >= 0,
+                 "replay.keyframe_translation_m and keyframe_rotation_deg must be >= 0 (0 and 0 replay every frame)")
         _require(0 <= self.icp_min_fitness <= 1 and 0 <= self.icp_min_overlap <= 1 and self.icp_max_rmse_m > 0,
                  "replay.icp_min_fitness and icp_min_overlap must be in [0, 1], icp_max_rmse_m positive")
         _require(self.frames_per_iteration >= 0, "replay.frames_per_iteration must be >= 0")

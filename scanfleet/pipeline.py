@@ -296,7 +296,8 @@ def build_capture(config: RunConfig):
     scene = load_scene(config.scene, seed=config.seed, mesh_options=config.scene_import) if config.scene else None
     capture, _, _ = bag_replay_capture(list(rp.paths), rp.frames_per_iteration or None, rp.iteration_seconds or None,
                                        rp.robots_from_namespaces, scene, rp.bag_config(), rp.estimate_start_transforms,
-                                       (rp.icp_min_fitness, rp.icp_max_rmse_m, rp.icp_min_overlap))
+                                       (rp.icp_min_fitness, rp.icp_max_rmse_m, rp.icp_min_overlap), rp.image_width_limit,
+                                       (rp.keyframe_translation_m, rp.keyframe_rotation_deg), rp.background_read)
     return capture
 
 

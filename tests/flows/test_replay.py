@@ -32,7 +32,8 @@ def test_bag_round_trip_gives_the_same_frames_and_metrics(tmp_path, direct_run, 
     bag = write_bag(frames, tmp_path / ("rec.bag" if fmt == "ros1" else "rec"), fmt)
     cfg = apply_overrides(build_config("smoke"), {
         "capture.source": "replay", "replay.paths": str(bag), "replay.robots_from_namespaces": True,
-        "replay.frames_per_iteration": 12, "scene": "studio"})
+        "replay.frames_per_iteration": 12, "scene": "studio",
+        "replay.keyframe_translation_m": 0.0, "replay.keyframe_rotation_deg": 0.0})  # every frame, to compare them all
     replayed = run_reconstruction(cfg, tmp_path / "runs", progress=False)
     back = _frames(replayed, RunStore)
     assert len(back) == len(frames)

@@ -58,6 +58,8 @@ def test_two_robot_bag_replays_with_start_transforms_from_a_toml_file(tmp_path, 
 [replay]
 robots_from_namespaces = true
 frames_per_iteration = 8
+keyframe_translation_m = 0.0   # every frame, to compare them all with the recording
+keyframe_rotation_deg = 0.0
 
 [[replay.robots]]
 namespace = "/tb0"
