@@ -38,9 +38,10 @@ def downscale_frame(frame: Frame, factor: int) -> Frame:
     rgb = frame.rgb[:h, :w].reshape(h // k, k, w // k, k, 3).astype(np.float32).mean(axis=(1, 3))
     blocks = frame.depth[:h, :w].reshape(h // k, k, w // k, k).transpose(0, 2, 1, 3).reshape(h // k, w // k, k * k)
     valid = blocks > 0
-    with np.errstate(all="ignore"):
-        depth = np.nanmedian(np.where(valid, blocks, np.nan), axis=2)
-    depth = np.where(valid.any(axis=2), depth, 0.0).astype(np.float32)
+    n_valid = valid.sum(axis=2)
+    ordered = np.sort(np.where(valid, blocks, np.inf), axis=2)  # valid depths first, in order
+    lower = np.take_along_axis(ordered, np.maximum(n_valid - 1, 0)[..., None] // 2, axis=2)[..., 0]
+    depth = np.where(n_valid > 0, lower, 0.0).astype(np.float32)  # the (lower) median of the valid depths
     scaled = Intrinsics(w // k, h // k, intr.fx / k, intr.fy / k, intr.cx / k, intr.cy / k)
     instance = None if frame.instance is None else frame.instance[:h:k, :w:k].copy()
     return replace(frame, intrinsics=scaled, rgb=np.clip(np.rint(rgb), 0, 255).astype(np.uint8), depth=depth,
