@@ -135,8 +135,12 @@ def replay(bag: Path, overrides: dict, out: Path, until_s: float | None) -> dict
     summary = run_reconstruction(cfg, out / "runs", progress=False)
     wall = time.perf_counter() - start
     psnr, gaussians = held_out_psnr(summary.run_dir, cfg)
+    from scanfleet.inspect import load_run
+
+    per_stage = load_run(summary.run_dir).timings().groupby("stage")["wall_s"].sum().sort_values(ascending=False)
     return {"wall_s": wall, "frames": int(summary.views), "recall": summary.metrics.get("recall"),
-            "accuracy_cm": summary.metrics.get("accuracy_cm"), "psnr_db": psnr, "gaussians": gaussians}
+            "accuracy_cm": summary.metrics.get("accuracy_cm"), "psnr_db": psnr, "gaussians": gaussians,
+            "iterations": int(summary.iterations), "stage_s": {k: round(float(v), 1) for k, v in per_stage.items()}}
 
 
 def prefix_bag(bag: Path, until_s: float, dest: Path) -> Path:
@@ -192,6 +196,9 @@ def main() -> None:
         print(f"{r['setting']:22s} {r['wall_s']:9.1f} {r['recording_s']:7.1f} {r['ratio']:6.2f} "
               f"{r['frames']:5d}/{r['recorded_frames']:<5d} {r['recall']:7.3f} {r['accuracy_cm']:7.2f} {r['psnr_db']:6.2f} "
               f"{(r['gaussians'] or 0):7.0f}" + ("  (prefix)" if r["prefix"] else ""))
+    print("\nseconds per stage, summed over the iterations (the rest of the replay time: reading, final mesh and metrics)")
+    for r in rows:
+        print(f"{r['setting']:22s} {r['iterations']:3d} iterations: " + ", ".join(f"{k} {v:.0f}" for k, v in list(r["stage_s"].items())[:6]))
     if args.json:
         args.json.write_text(json.dumps({"frames": args.frames, "duration_s": duration, "rows": rows}, indent=2))
 

@@ -2,7 +2,17 @@
 
 
 class ScanfleetError(Exception):
-    """Base class of every error scanfleet raises on purpose."""
+    """Base class of every error scanfleet raises on purpose: what is wrong, and optionally a hint saying what to do.
+
+    The command line prints both without a traceback (``-v`` shows it); ``str()`` gives the message and the hint."""
+
+    def __init__(self, message: str = "", hint: str = ""):
+        super().__init__(message)
+        self.message = str(message)
+        self.hint = str(hint)
+
+    def __str__(self) -> str:
+        return f"{self.message}\nhint: {self.hint}" if self.hint else self.message
 
 
 class ConfigError(ScanfleetError):

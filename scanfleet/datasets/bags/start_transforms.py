@@ -68,12 +68,13 @@ def check_start_estimates(estimates: Mapping[int, StartTransformEstimate], min_f
         lines.append(f"robot {r}{f' ({ns})' if ns else ''}: " + ", ".join(failed))
     example_ns = namespaces.get(next(iter(bad)), "") or "/tb1"
     raise StartTransformError(
-        "the ICP start transforms are not trustworthy (its first frames do not overlap the reference robot's "
-        "enough to place it): " + "; ".join(lines) + ". Give each robot's start transform (world <- odom) instead: in "
-        f"the config file, [[replay.robots]] namespace = \"{example_ns}\" start = [x, y, z, yaw_deg] (or "
-        f"[tx, ty, tz, qw, qx, qy, qz]), or on the command line --robot-start {example_ns}=x,y,z,yaw_deg; with "
-        "--estimate-start-transforms such a start is ICP's initial guess, so a rough one (within 0.25 m and 20 degrees) "
-        "is enough. The thresholds are replay.icp_min_fitness, replay.icp_max_rmse_m and replay.icp_min_overlap")
+        "the ICP start transforms are not trustworthy (the robot's first frames do not overlap the reference robot's "
+        "enough to place it): " + "; ".join(lines),
+        hint="give each robot's start transform (world <- odom) instead: in the config file, [[replay.robots]] "
+        f"namespace = \"{example_ns}\" start = [x, y, z, yaw_deg] (or [tx, ty, tz, qw, qx, qy, qz]), or on the command "
+        f"line --robot-start {example_ns}=x,y,z,yaw_deg; with --estimate-start-transforms such a start is ICP's initial "
+        "guess, so a rough one (within 0.25 m and 20 degrees) is enough. The thresholds are replay.icp_min_fitness, "
+        "replay.icp_max_rmse_m and replay.icp_min_overlap")
 
 
 def estimate_start_transforms(
