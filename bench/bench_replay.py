@@ -105,7 +105,7 @@ def make_recording(path: Path, n_frames: int, fps: float, scene_name: str = "stu
 def held_out_psnr(run_dir: Path, config) -> tuple[float, int]:
     """PSNR of the run's final 3DGS map on the scene's held-out views (as a simulated run measures it), and its size."""
     from scanfleet.datasets.scenes import load_scene
-    from scanfleet.perception import gaussians_from_table, held_out_truth, render_quality
+    from scanfleet.run.perception import gaussians_from_table, held_out_truth, render_quality
     from scanfleet.store import RunStore
 
     store = RunStore(run_dir.parent, run_dir.name)
@@ -122,8 +122,9 @@ def held_out_psnr(run_dir: Path, config) -> tuple[float, int]:
 
 def replay(bag: Path, overrides: dict, out: Path, until_s: float | None) -> dict:
     """Replay the bag with the default preset and these overrides; wall time and quality."""
-    from scanfleet.config import apply_overrides, build_config
-    from scanfleet.pipeline import run_reconstruction
+    from scanfleet.config import apply_overrides
+    from scanfleet.configure import build_config
+    from scanfleet.run.pipeline import run_reconstruction
 
     cfg = apply_overrides(build_config("default"), {"capture.source": "replay", "replay.paths": str(bag),
                                                    "replay.robots_from_namespaces": True, "scene": "studio", **overrides})

@@ -61,6 +61,9 @@ def test_class_mapping_rules():
     gadget = m["xyzzy gadget"]
     assert (gadget.how, gadget.category, gadget.class_id) == ("unmapped", "xyzzy gadget", -1)  # kept as text
     assert normalize_name(" Wall_Cabinet ") == "wall cabinet"
+    # without an encoder (a source alone; a run passes the vocabulary's) such names stay text, none is dropped
+    alone = map_class_names(["sofa", "lounge seat"])
+    assert (alone["sofa"].how, alone["lounge seat"].how, alone["lounge seat"].category) == ("synonym", "unmapped", "lounge seat")
 
 
 # -- layouts --------------------------------------------------------------------------------------

@@ -8,14 +8,15 @@ import json
 import numpy as np
 import pytest
 
-from scanfleet.config import apply_overrides, build_config, robots_with_cli_entries
+from scanfleet.config import apply_overrides, robots_with_cli_entries
+from scanfleet.configure import build_config
 from scanfleet.datasets.bag_config import BagConfig, Extrinsic, RobotBagConfig
 from scanfleet.datasets.bag_writer import write_bag
 from scanfleet.datasets.bags import StartTransformError
 from scanfleet.errors import ConfigError
 from scanfleet.frames import table_to_frames
 from scanfleet.geometry import pose_from_translation_quat
-from scanfleet.pipeline import run_reconstruction
+from scanfleet.run.pipeline import run_reconstruction
 from scanfleet.store import RunStore
 
 # robot 0 powered on at (0.5, -0.3) turned 30 degrees, robot 1 at (-1, 2) turned -60 degrees (world <- odom)
@@ -88,7 +89,7 @@ def test_without_start_transforms_the_robots_stay_in_their_odometry_frames(tmp_p
     frames, bag = recording
     cfg = apply_overrides(build_config("smoke"), {"capture.source": "replay", "replay.paths": str(bag),
                                                   "replay.robots_from_namespaces": True, "scene": ""})
-    from scanfleet.pipeline import build_capture
+    from scanfleet.run.captures import build_capture
 
     capture = build_capture(cfg)
     sources = {r["robot"]: r["source"] for r in capture.start_transforms}

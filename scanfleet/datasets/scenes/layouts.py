@@ -161,6 +161,30 @@ def _ply_faces(ply, path: Path) -> tuple[np.ndarray, np.ndarray, dict[str, np.nd
     return triangles[order].astype(np.int32), owner[order], props
 
 
+def _mesh_face_colors(mesh, vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray | None:
+    """(F, 3) uint8 face colours from an Open3D legacy mesh's vertex colours or texture, or None."""
+    if mesh.has_vertex_colors() and len(mesh.vertex_colors) == len(vertices):
+        vc = np.asarray(mesh.vertex_colors, dtype=np.float64)
+        return np.clip(np.rint(vc[triangles].mean(axis=1) * 255), 0, 255).astype(np.uint8)
+    if mesh.has_triangle_uvs() and mesh.has_textures() and len(mesh.triangle_uvs) == 3 * len(triangles):
+        uv = np.asarray(mesh.triangle_uvs, dtype=np.float64).reshape(-1, 3, 2).mean(axis=1)
+        ids = np.asarray(mesh.triangle_material_ids) if mesh.has_triangle_material_ids() else np.zeros(len(triangles), int)
+        out = np.full((len(triangles), 3), 200, dtype=np.uint8)
+        for k, tex in enumerate(mesh.textures):
+            img = np.asarray(tex)
+            if img.size == 0:
+                continue
+            sel = ids == k
+            h, w = img.shape[:2]
+            px = np.clip((uv[sel, 0] % 1.0 * w).astype(int), 0, w - 1)
+            py = np.clip(((1.0 - uv[sel, 1] % 1.0) * h).astype(int), 0, h - 1)
+            col = img[py, px]
+            col = col[:, :3] if col.ndim == 2 else np.repeat(col[:, None], 3, axis=1)
+            out[sel] = (col * 255 if col.dtype.kind == "f" else col).astype(np.uint8)
+        return out
+    return None
+
+
 def _face_colors_from_vertices(colors: np.ndarray | None, triangles: np.ndarray) -> np.ndarray | None:
     if colors is None:
         return None
@@ -254,8 +278,6 @@ def read_habitat_semantic_txt(path: Path) -> dict[str, tuple[int, str]]:
 def read_habitat(path: Path, txt_path: Path) -> LabelledMesh:
     """HM3D-semantics: <name>.semantic.glb with faces coloured per object, and <name>.semantic.txt."""
     import open3d as o3d
-
-    from scanfleet.datasets.scenes.user_meshes import _mesh_face_colors
 
     mesh = o3d.io.read_triangle_mesh(str(path), enable_post_processing=False, print_progress=False)
     vertices = np.asarray(mesh.vertices, dtype=np.float32)

@@ -14,7 +14,7 @@ from scanfleet.datasets.scenes.class_map import DEFAULT_SIMILARITY, ClassMatch, 
 from scanfleet.datasets.scenes.floor_plans import list_scenes
 from scanfleet.datasets.scenes.free_space import FloorEstimate, FreeSpace, detect_floor, flood_free_space
 from scanfleet.datasets.scenes.labels import scannet200_labels
-from scanfleet.datasets.scenes.layouts import LabelledMesh, read_layout
+from scanfleet.datasets.scenes.layouts import LabelledMesh, _mesh_face_colors, read_layout
 from scanfleet.datasets.scenes.scene import (
     DEFAULT_TEXEL_SIZE,
     ROBOT_HEIGHT,
@@ -177,30 +177,6 @@ class MeshScene(Scene):
     def free_floor(self, resolution: float = FREE_SPACE_VOXEL) -> tuple[np.ndarray, np.ndarray]:
         """Bool map (nx, ny) of floor cells free from the floor to robot height (no clearance), and its (x, y) origin."""
         return self.traversable_map(resolution, robot_radius=0.0)
-
-
-def _mesh_face_colors(mesh, vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray | None:
-    """(F, 3) uint8 face colours from an Open3D legacy mesh's vertex colours or texture, or None."""
-    if mesh.has_vertex_colors() and len(mesh.vertex_colors) == len(vertices):
-        vc = np.asarray(mesh.vertex_colors, dtype=np.float64)
-        return np.clip(np.rint(vc[triangles].mean(axis=1) * 255), 0, 255).astype(np.uint8)
-    if mesh.has_triangle_uvs() and mesh.has_textures() and len(mesh.triangle_uvs) == 3 * len(triangles):
-        uv = np.asarray(mesh.triangle_uvs, dtype=np.float64).reshape(-1, 3, 2).mean(axis=1)
-        ids = np.asarray(mesh.triangle_material_ids) if mesh.has_triangle_material_ids() else np.zeros(len(triangles), int)
-        out = np.full((len(triangles), 3), 200, dtype=np.uint8)
-        for k, tex in enumerate(mesh.textures):
-            img = np.asarray(tex)
-            if img.size == 0:
-                continue
-            sel = ids == k
-            h, w = img.shape[:2]
-            px = np.clip((uv[sel, 0] % 1.0 * w).astype(int), 0, w - 1)
-            py = np.clip(((1.0 - uv[sel, 1] % 1.0) * h).astype(int), 0, h - 1)
-            col = img[py, px]
-            col = col[:, :3] if col.ndim == 2 else np.repeat(col[:, None], 3, axis=1)
-            out[sel] = (col * 255 if col.dtype.kind == "f" else col).astype(np.uint8)
-        return out
-    return None
 
 
 def _read_face_labels(path: Path, n_faces: int, similarity: float = DEFAULT_SIMILARITY,

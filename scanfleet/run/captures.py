@@ -4,8 +4,9 @@
   one batch per iteration.
 - `ReplayCapture`: frames recorded by real robots (ROS bags) or exported (COLMAP), grouped into
   iterations in time order; the views are the recorded camera poses.
-- The autonomous capture (the planner's next views rendered by the simulator) lives with the
-  planner stages in the pipeline.
+- `PlannerCapture`: the autonomous capture, the planner's next views rendered by the simulator.
+
+`build_capture` makes the capture a config describes.
 """
 
 from __future__ import annotations
@@ -18,10 +19,23 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from scanfleet.datasets.trajectory import viewpoints_table
+from scanfleet.config import ReplayConfig, RunConfig
+from scanfleet.datasets.bag_config import BagConfig, Extrinsic
+from scanfleet.datasets.bag_config import RobotBagConfig
+from scanfleet.datasets.bags import BagFrameSource, group_frames
+from scanfleet.datasets.bags.background import BackgroundGroups
+from scanfleet.datasets.bags.keyframes import downscale_factor, downscale_frame, motion_keyframes
+from scanfleet.datasets.bags.start_transforms import resolve_start_transforms
+from scanfleet.datasets.scenes import load_scene
+from scanfleet.datasets.simulator import SimulatorSource, sweep_trajectory
+from scanfleet.datasets.trajectory import load_trajectory, viewpoints_table
 from scanfleet.errors import InputError
 from scanfleet.frames import Frame
-from scanfleet.geometry import backproject
+from scanfleet.geometry import backproject, viewpoints_to_poses
+from scanfleet.metrics import FreeSpaceOracle
+from scanfleet.plots import save_replay_starts
+from scanfleet.stages.robots import spin_viewpoints, start_viewpoints, validate_start_poses
+from scanfleet.stages.vocabulary import embed_texts
 
 log = logging.getLogger(__name__)
 
@@ -88,8 +102,6 @@ class ReplayCapture:
     def record(self, store) -> None:
         """Write the start transforms chosen to the manifest and draw the robots' odometry in the world
         (final/replay_start_transforms.png)."""
-        from scanfleet.plots import save_replay_starts
-
         starts = getattr(self, "start_transforms", None)
         if not starts:
             return
@@ -128,6 +140,20 @@ def recorded_bounds(frames: list[Frame], margin: float = 0.5, stride: int = 8) -
     return np.stack([lo, hi])
 
 
+def bag_config(replay: ReplayConfig) -> BagConfig:
+    """The bag reader's settings from the replay config section, with each [[replay.robots]] entry's start and extrinsic."""
+    t = replay.t265_to_camera
+    robots = tuple(RobotBagConfig(robot=r.robot if r.robot >= 0 or replay.robots_from_namespaces else k,
+                                  namespace=r.namespace, start=Extrinsic.from_matrix(r.start_matrix()),
+                                  t265_to_camera=(Extrinsic(tuple(r.t265_to_camera[:3]), tuple(r.t265_to_camera[3:]))
+                                                  if r.t265_to_camera else None))
+                   for k, r in enumerate(replay.robots))
+    return BagConfig(robots=robots, robots_from_namespaces=replay.robots_from_namespaces,
+                     t265_to_camera=Extrinsic(tuple(t[:3]), tuple(t[3:])),
+                     color_depth_tolerance_s=replay.color_depth_tolerance_s, pose_tolerance_s=replay.pose_tolerance_s,
+                     undistort=replay.undistort)
+
+
 def bag_replay_capture(paths: list[str], frames_per_iteration: int | None, iteration_seconds: float | None,
                        robots_from_namespaces: bool = False, scene=None, bag_config=None, estimate_starts: bool = False,
                        icp_limits: tuple[float, float, float] = (0.6, 0.03, 0.4), width_limit: int = 0,
@@ -137,11 +163,6 @@ def bag_replay_capture(paths: list[str], frames_per_iteration: int | None, itera
     icp_limits: least fitness, largest point-to-plane RMSE (m) and least overlap an ICP start must reach; width_limit:
     frames wider than this are downscaled (0: never); keyframes: (metres, degrees) a robot must move or turn for its
     next frame to be replayed; background: read the bag in a thread while the first iterations run."""
-    from scanfleet.datasets.bags import BagFrameSource, group_frames
-    from scanfleet.datasets.bags.background import BackgroundGroups
-    from scanfleet.datasets.bags.keyframes import downscale_factor, downscale_frame, motion_keyframes
-    from scanfleet.datasets.bags.start_transforms import resolve_start_transforms
-
     source = BagFrameSource(paths if len(paths) > 1 else paths[0], bag_config, robots_from_namespaces=robots_from_namespaces)
     source, starts = resolve_start_transforms(source, estimate_starts, *icp_limits)
     for record in starts:
@@ -186,16 +207,12 @@ class PlannerCapture:
     """Autonomous capture: the robots spin at their start poses, then take the views the planner plans."""
 
     def __init__(self, source, scene, start_viewpoints: np.ndarray, spin_views: int):
-        from scanfleet.stages.robots import spin_viewpoints
-
         self.source = source
         self.scene = scene
         self.bounds = np.asarray(scene.bounds, float)
         self.start_viewpoints = np.asarray(start_viewpoints, float)
         spins = spin_viewpoints(self.start_viewpoints, spin_views)  # (R, n, 5)
         robots = np.repeat(np.arange(len(spins), dtype=np.int32), spins.shape[1])
-        from scanfleet.geometry import viewpoints_to_poses
-
         poses = viewpoints_to_poses(spins.reshape(-1, 5))
         times = np.tile(np.arange(spins.shape[1], dtype=np.int64) * 400_000_000, len(spins))
         self._views: dict[int, pa.Table] = {0: viewpoints_table(robots, poses, times)}
@@ -212,3 +229,42 @@ class PlannerCapture:
 
     def frames(self, iteration: int, views: pa.Table, first_frame_index: int) -> list[Frame]:
         return self.source.capture(views, first_frame_index)
+
+
+def scripted_capture(config: RunConfig):
+    """The simulator capture of a run: a sweep of the scene's rooms or a trajectory file, batched per iteration."""
+    cap = config.capture
+    trajectory = load_trajectory(cap.trajectory, n_robots=config.robots) if cap.source == "trajectory" else None
+    scene = load_scene(config.scene, seed=config.seed, mesh_options=config.scene_import, encode=embed_texts)
+    if trajectory is None:
+        trajectory = sweep_trajectory(scene, config.robots, cap, config.robot)
+    if len(trajectory) == 0:
+        raise InputError("the capture has no views")
+    batches = trajectory.iteration_batches(cap.views_per_iteration, cap.view_budget)
+    return ScriptedCapture(SimulatorSource(scene, config.sensor, config.seed), batches, scene.bounds, scene)
+
+
+def planner_capture(config: RunConfig):
+    """The autonomous capture: robots start at the scene's start poses (validated) and follow the planner."""
+    scene = load_scene(config.scene, seed=config.seed, mesh_options=config.scene_import, encode=embed_texts)
+    starts = start_viewpoints(scene.start_poses(config.robots, config.robot.footprint_radius), config.robot, scene.floor_z)
+    lo, hi = scene.bounds
+    validate_start_poses(starts, lo, hi, config.robot, FreeSpaceOracle(scene).is_free, scene.floor_z)
+    return PlannerCapture(SimulatorSource(scene, config.sensor, config.seed), scene, starts, config.capture.initial_spin_views)
+
+
+def build_capture(config: RunConfig):
+    """The capture a config describes: the planner (autonomous), the simulator (sweep or trajectory) or a replay."""
+    if config.capture.source == "planner":
+        return planner_capture(config)
+    if config.capture.source != "replay":
+        return scripted_capture(config)
+    rp = config.replay
+    if not rp.paths:
+        raise InputError("capture.source='replay' needs replay.paths (scanfleet replay PATH ...)")
+    scene = load_scene(config.scene, seed=config.seed, mesh_options=config.scene_import, encode=embed_texts) if config.scene else None
+    capture, _, _ = bag_replay_capture(list(rp.paths), rp.frames_per_iteration or None, rp.iteration_seconds or None,
+                                       rp.robots_from_namespaces, scene, bag_config(rp), rp.estimate_start_transforms,
+                                       (rp.icp_min_fitness, rp.icp_max_rmse_m, rp.icp_min_overlap), rp.image_width_limit,
+                                       (rp.keyframe_translation_m, rp.keyframe_rotation_deg), rp.background_read)
+    return capture
