@@ -17,14 +17,41 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
 log = logging.getLogger("scanfleet")
 
 
+_VERBOSE = False
+
+
+class _NoScanfleetTracebacks(logging.Filter):
+    """Drops the traceback Prefect logs for a flow or task that raised a ScanfleetError: the CLI prints its message
+    and hint (``-v`` keeps the traceback)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        exc = record.exc_info[1] if record.exc_info else None
+        return not isinstance(exc, ScanfleetError)
+
+
 def _setup_logging(verbose: bool) -> None:
+    global _VERBOSE
+    _VERBOSE = verbose
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)-7s %(name)s: %(message)s", datefmt="%H:%M:%S")
     logging.getLogger("scanfleet").setLevel(logging.DEBUG if verbose else logging.INFO)
+    if not verbose:
+        for name in ("prefect.flow_runs", "prefect.task_runs"):
+            logging.getLogger(name).addFilter(_NoScanfleetTracebacks())
 
 
 def _fail(exc: Exception) -> None:
-    typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
-    raise typer.Exit(2)
+    """Print a ScanfleetError's message and hint (its traceback with -v) and exit: 2, or 128 + signal for a stopped run."""
+    if _VERBOSE:
+        import traceback
+
+        typer.echo("".join(traceback.format_exception(exc)), err=True)
+    message, hint = getattr(exc, "message", str(exc)), getattr(exc, "hint", "")
+    code = getattr(exc, "exit_code", 2)
+    typer.secho(f"{'stopped' if code != 2 else 'error'}: {message}", fg=typer.colors.YELLOW if code != 2 else typer.colors.RED,
+                err=True)
+    if hint:
+        typer.secho(f"hint: {hint}", err=True)
+    raise typer.Exit(code)
 
 
 SceneOpt = typer.Option(None, "--scene", help="built-in scene name (see `scanfleet scenes`) or a mesh file (PLY/OBJ/GLB)")

@@ -191,6 +191,7 @@ def bag_replay_capture(paths: list[str], frames_per_iteration: int | None, itera
     else:
         capture = ReplayCapture(list(groups), identity, scene)
     capture.start_transforms = starts
+    capture.time_span_ns = source.time_span()  # the progress bar counts seconds of recording
     residuals = {r["robot"]: {k: r[k] for k in ("fitness", "plane_rmse_m", "overlap") if k in r} for r in starts if "fitness" in r}
     return capture, source.report, residuals
 

@@ -23,7 +23,6 @@ from typing import Any, Callable, Protocol
 import numpy as np
 import open3d as o3d
 import pyarrow as pa
-from tqdm.auto import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
 from scanfleet import __version__
@@ -36,6 +35,7 @@ from scanfleet.metrics import (Metric, coverage, geometry_metrics, metrics_dict,
 from scanfleet.plots import save_occupancy_topdown, save_run_topdown
 from scanfleet.run.captures import build_capture
 from scanfleet.run.context import MapState, RunContext, new_maps, restore_maps
+from scanfleet.run.control import STOP, RunProgress, RunStopped, stop_on_signals
 from scanfleet.run.dag import STAGES
 from scanfleet.run.perception import (GaussianState, SemanticState, gaussians_from_table, ingest_stage, novel_view_metrics,
                                       prune_due, prune_stage, save_view_pairs, segment_stage, segmentation_available,
@@ -162,6 +162,7 @@ class _RunState:
     previous_update: StageOutputs | None = None
     frames_at_last_prune: int = 0
     stop_reason: str = ""
+    progress: RunProgress | None = None
 
 
 class _Iteration:
@@ -174,13 +175,21 @@ class _Iteration:
         self._done: dict[str, StageOutputs | None] = {}
 
     def walk(self) -> None:
-        """Run every declared stage of the iteration in order, then settle the outputs still running."""
+        """Run every declared stage of the iteration in order, then settle the outputs still running; a stop asked
+        for (SIGTERM, Ctrl-C) is honoured at each stage boundary, once the stages running have finished."""
         for spec in STAGES:
+            STOP.check(self.ctx.store.run_id, f"before {spec.name} of iteration {self.iteration}", self.settle)
             getattr(self, spec.name)()
+        self.settle()
+
+    def settle(self) -> None:
+        """Wait for the stages still running."""
         for name in list(self._pending):
             self.get(name)
 
     def submit(self, name: str, fn: Callable, *args: Any) -> None:
+        if self.state.progress is not None:
+            self.state.progress.stage(self.iteration, name)
         self._pending[name] = self.executor.submit(name, fn, self.ctx, self.iteration, *args)
 
     def get(self, name: str) -> StageOutputs | None:
@@ -305,19 +314,26 @@ def run_reconstruction(config: RunConfig, out_dir: str | Path = "runs", run_id: 
         log.info("no segmentation: the simulated detector needs a scene and segment.proposer='clip' needs weights")
     state.robots = initial_robots(ctx) if state.planning else None
     iteration = 0
-    bar = tqdm(desc=f"run {store.run_id}", unit="iter", disable=not progress)
-    with logging_redirect_tqdm():
-        while not state.stop_reason and (viewpoints := capture.views(iteration)) is not None and viewpoints.num_rows:
-            iter_start = len(ctx.timings)
-            _Iteration(ctx, executor, state, iteration, viewpoints).walk()
-            store.write_timings(iteration, ctx.timings[iter_start:])
-            if observer is not None:
-                observer.on_iteration(iteration, dict(ctx.outputs), config)
-            ctx.outputs.clear()
-            store.update_manifest(iterations_done=iteration + 1, views_done=state.frame_index)
-            iteration += 1
-            bar.update(1)
-    bar.close()
+    total, unit, done = progress_measure(config, capture)
+    state.progress = RunProgress(store.run_id, total, unit, progress)
+    try:
+        with logging_redirect_tqdm(), stop_on_signals():
+            while not state.stop_reason and (viewpoints := capture.views(iteration)) is not None and viewpoints.num_rows:
+                iter_start = len(ctx.timings)
+                _Iteration(ctx, executor, state, iteration, viewpoints).walk()
+                store.write_timings(iteration, ctx.timings[iter_start:])
+                if observer is not None:
+                    observer.on_iteration(iteration, dict(ctx.outputs), config)
+                ctx.outputs.clear()
+                store.update_manifest(iterations_done=iteration + 1, views_done=state.frame_index)
+                iteration += 1
+                state.progress.advance_to(done(state.frame_index, viewpoints))
+                STOP.check(store.run_id, f"after iteration {iteration - 1}")
+    except RunStopped as stopped:
+        store.update_manifest(status="stopped", stopped_at=_now(), stop_reason=stopped.message)
+        raise
+    finally:
+        state.progress.close()
     stop_reason = state.stop_reason or "capture finished"
     store.drop_iterations_from(iteration)
     maps = state.maps
@@ -333,6 +349,20 @@ def run_reconstruction(config: RunConfig, out_dir: str | Path = "runs", run_id: 
     log.info("run %s: %d iterations, %d views, %.1fs; %d stages computed, %d from the cache", summary.run_id,
              summary.iterations, summary.views, summary.wall_s, summary.stages_recomputed, summary.stages_cached)
     return summary
+
+
+def progress_measure(config: RunConfig, capture) -> tuple[float | None, str, Callable[[int, pa.Table], float]]:
+    """What the progress bar counts: (total, unit, done(views so far, last iteration's views)). Views out of the
+    budget for an autonomous run, out of the capture's views for a scripted one, seconds of recording for a replay."""
+    if config.capture.source == "planner":
+        return float(config.capture.view_budget), "views", lambda views, _: float(views)
+    if hasattr(capture, "batches"):
+        return float(sum(b.num_rows for b in capture.batches)), "views", lambda views, _: float(views)
+    span = getattr(capture, "time_span_ns", None)
+    if span is None:
+        return None, "frames", lambda views, _: float(views)
+    t0, t1 = span
+    return max((t1 - t0) / 1e9, 1e-9), "s", lambda _, last: float((int(np.max(last["time_ns"].to_numpy())) - t0) / 1e9)
 
 
 def initial_robots(ctx: RunContext) -> pa.Table:

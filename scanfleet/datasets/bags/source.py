@@ -260,6 +260,19 @@ class BagFrameSource:
             tracks[rs.robot] = (track.times, rs.start @ track.poses @ rs.t265_to_camera)
         return tracks
 
+    def time_span(self) -> tuple[int, int] | None:
+        """(first, last) message time of the bags in ns, from their indexes (None for a damaged bag read sequentially)."""
+        spans = []
+        for path in dict.fromkeys(s.path for s in self._streams):
+            stream = _BagStream(path, self.config.default_typestore)
+            try:
+                if stream._reader is None:
+                    return None
+                spans.append((int(stream._reader.start_time), int(stream._reader.end_time)))
+            finally:
+                stream.close()
+        return (min(s for s, _ in spans), max(e for _, e in spans)) if spans else None
+
     def grouped(self, iteration_seconds: float | None = None, frames_per_iteration: int | None = None) -> Iterator[list[Frame]]:
         """Frames grouped into iterations in time order (see group_frames)."""
         return group_frames(self, iteration_seconds=iteration_seconds, frames_per_iteration=frames_per_iteration)
