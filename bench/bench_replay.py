@@ -25,6 +25,7 @@ import argparse
 import json
 import logging
 import math
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -38,6 +39,8 @@ SPEED = 0.3  # m/s
 SETTINGS = {
     # name: (overrides, run on a prefix only)
     "defaults": ({}, False),
+    "denser": ({"replay.keyframe_translation_m": 0.1, "replay.keyframe_rotation_deg": 10.0,
+                "replay.frames_per_iteration": 40}, False),
     "every_frame": ({"replay.keyframe_translation_m": 0.0, "replay.keyframe_rotation_deg": 0.0}, False),
     "width_320": ({"replay.image_width_limit": 320}, False),
     "no_background_read": ({"replay.background_read": False}, False),
@@ -132,14 +135,18 @@ def replay(bag: Path, overrides: dict, out: Path, until_s: float | None) -> dict
     if until_s is not None:  # a prefix of the recording, as its own bag
         path = prefix_bag(bag, until_s, out / "prefix.bag")
         cfg = apply_overrides(cfg, {"replay.paths": str(path)})
-    start = time.perf_counter()
+    import resource
+
+    start, cpu0 = time.perf_counter(), resource.getrusage(resource.RUSAGE_SELF)
     summary = run_reconstruction(cfg, out / "runs", progress=False)
     wall = time.perf_counter() - start
+    cpu1 = resource.getrusage(resource.RUSAGE_SELF)
+    cpu = (cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime)
     psnr, gaussians = held_out_psnr(summary.run_dir, cfg)
     from scanfleet.inspect import load_run
 
     per_stage = load_run(summary.run_dir).timings().groupby("stage")["wall_s"].sum().sort_values(ascending=False)
-    return {"wall_s": wall, "frames": int(summary.views), "recall": summary.metrics.get("recall"),
+    return {"wall_s": wall, "cpu_s": cpu, "frames": int(summary.views), "recall": summary.metrics.get("recall"),
             "accuracy_cm": summary.metrics.get("accuracy_cm"), "psnr_db": psnr, "gaussians": gaussians,
             "iterations": int(summary.iterations), "stage_s": {k: round(float(v), 1) for k, v in per_stage.items()}}
 
@@ -192,9 +199,10 @@ def main() -> None:
         log.info("%s: %.0f s for %.0f s of recording (x%.2f)", name, result["wall_s"], recorded, result["wall_s"] / recorded)
 
     print(f"\nreplay of a two-robot {WIDTH}x{HEIGHT} recording, {args.frames} frames, {duration:.0f} s (default preset, studio)")
-    print(f"{'setting':22s} {'replay s':>9s} {'rec. s':>7s} {'ratio':>6s} {'frames':>11s} {'recall':>7s} {'acc cm':>7s} {'PSNR':>6s} {'gauss':>7s}")
+    print(f"load average at the end {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (the wall times scale with it; CPU s less)")
+    print(f"{'setting':22s} {'replay s':>9s} {'cpu s':>7s} {'rec. s':>7s} {'ratio':>6s} {'frames':>11s} {'recall':>7s} {'acc cm':>7s} {'PSNR':>6s} {'gauss':>7s}")
     for r in rows:
-        print(f"{r['setting']:22s} {r['wall_s']:9.1f} {r['recording_s']:7.1f} {r['ratio']:6.2f} "
+        print(f"{r['setting']:22s} {r['wall_s']:9.1f} {r['cpu_s']:7.0f} {r['recording_s']:7.1f} {r['ratio']:6.2f} "
               f"{r['frames']:5d}/{r['recorded_frames']:<5d} {r['recall']:7.3f} {r['accuracy_cm']:7.2f} {r['psnr_db']:6.2f} "
               f"{(r['gaussians'] or 0):7.0f}" + ("  (prefix)" if r["prefix"] else ""))
     print("\nseconds per stage, summed over the iterations (the rest of the replay time: reading, final mesh and metrics)")

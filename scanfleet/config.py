@@ -184,8 +184,10 @@ class ReplayConfig:
     """Bag files or ROS2 bag folders; several paths are one robot each (robot id = position)."""
     robots_from_namespaces: bool = False
     """Find robots from topic namespaces (/tb0/..., /tb1/...) instead of one robot per path."""
-    frames_per_iteration: int = 40
-    """Frames over all robots grouped into one iteration, in time order (0: group by iteration_seconds)."""
+    frames_per_iteration: int = 60
+    """Frames over all robots grouped into one iteration, in time order (0: group by iteration_seconds). Each iteration
+    trains 3DGS for gaussians.steps steps and runs the planner stages, so fewer, larger iterations replay faster
+    (bench/bench_replay.py)."""
     iteration_seconds: float = 0.0
     """Group frames into iterations of this many seconds of recording (used when frames_per_iteration is 0)."""
     estimate_start_transforms: bool = False
@@ -212,10 +214,10 @@ class ReplayConfig:
     image_width_limit: int = 160
     """Frames wider than this are downscaled by an integer factor on reading (640 x 480 -> 160 x 120; block-mean colour,
     block-median depth), the resolution the maps' defaults are tuned for; 0 keeps the recorded resolution."""
-    keyframe_translation_m: float = 0.1
+    keyframe_translation_m: float = 0.15
     """A robot's frame is replayed when its camera moved at least this far since its last replayed frame (or turned
     keyframe_rotation_deg); both 0 replay every frame."""
-    keyframe_rotation_deg: float = 10.0
+    keyframe_rotation_deg: float = 15.0
     """See keyframe_translation_m: the turn, degrees, that makes a frame a keyframe."""
     background_read: bool = True
     """Read and decode the recording in a background thread while the first iterations run."""
