@@ -1,6 +1,6 @@
 """Replay time against recording time for a synthetic two-robot 640 x 480 recording, and the quality each setting gives.
 
-Run:  .venv/bin/python bench/bench_replay.py [--frames 520] [--fps 5] [--settings defaults,full_res,...] [--json out.json]
+Run:  .venv/bin/python bench/bench_replay.py [--frames 520] [--fps 5] [--settings defaults,denser,...] [--json out.json]
 
 The recording: two robots driving through the built-in `studio` (0.3 m/s along the rooms' sweep stations, the
 camera swinging +-50 degrees around the driving direction at 1 m height, pitch -10 degrees), rendered by the
