@@ -178,7 +178,7 @@ def _print_summary(result: dict) -> None:
 @app.command()
 def replay(paths: List[Path] = typer.Argument(..., help="ROS1 .bag files or ROS2 bag folders (several: one robot each)"),
            robots_from_namespaces: bool = typer.Option(False, "--robots-from-namespaces", help="robots from /tb0/, /tb1/ ... namespaces"),
-           frames_per_iteration: int = typer.Option(40, "--frames-per-iteration", help="frames over all robots per iteration (0: by time)"),
+           frames_per_iteration: Optional[int] = typer.Option(None, "--frames-per-iteration", help="frames over all robots per iteration (0: by time; default replay.frames_per_iteration)"),
            iteration_seconds: float = typer.Option(0.0, "--iteration-seconds", help="seconds of recording per iteration"),
            estimate_starts: bool = typer.Option(False, "--estimate-start-transforms", help="place robots by ICP of their first depth frames"),
            robot_start: Optional[List[str]] = typer.Option(None, "--robot-start", help="NS=x,y,z,yaw_deg or NS=tx,ty,tz,qw,qx,qy,qz: "
