@@ -17,14 +17,41 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
 log = logging.getLogger("scanfleet")
 
 
+_VERBOSE = False
+
+
+class _NoScanfleetTracebacks(logging.Filter):
+    """Drops the traceback Prefect logs for a flow or task that raised a ScanfleetError: the CLI prints its message
+    and hint (``-v`` keeps the traceback)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        exc = record.exc_info[1] if record.exc_info else None
+        return not isinstance(exc, ScanfleetError)
+
+
 def _setup_logging(verbose: bool) -> None:
+    global _VERBOSE
+    _VERBOSE = verbose
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)-7s %(name)s: %(message)s", datefmt="%H:%M:%S")
     logging.getLogger("scanfleet").setLevel(logging.DEBUG if verbose else logging.INFO)
+    if not verbose:
+        for name in ("prefect.flow_runs", "prefect.task_runs"):
+            logging.getLogger(name).addFilter(_NoScanfleetTracebacks())
 
 
 def _fail(exc: Exception) -> None:
-    typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
-    raise typer.Exit(2)
+    """Print a ScanfleetError's message and hint (its traceback with -v) and exit: 2, or 128 + signal for a stopped run."""
+    if _VERBOSE:
+        import traceback
+
+        typer.echo("".join(traceback.format_exception(exc)), err=True)
+    message, hint = getattr(exc, "message", str(exc)), getattr(exc, "hint", "")
+    code = getattr(exc, "exit_code", 2)
+    typer.secho(f"{'stopped' if code != 2 else 'error'}: {message}", fg=typer.colors.YELLOW if code != 2 else typer.colors.RED,
+                err=True)
+    if hint:
+        typer.secho(f"hint: {hint}", err=True)
+    raise typer.Exit(code)
 
 
 SceneOpt = typer.Option(None, "--scene", help="built-in scene name (see `scanfleet scenes`) or a mesh file (PLY/OBJ/GLB)")
@@ -59,11 +86,18 @@ def build_run_config(scene, robots, preset, seed, set_, config_file, trajectory=
     return build_config(preset, str(config_file) if config_file else None, overrides)
 
 
-@app.command()
-def scenes(export: Optional[str] = typer.Option(None, "--export", help="write this scene's ground-truth meshes (whole and observable) and instance table"),
+scenes_app = typer.Typer(add_completion=False, help="List the built-in scenes, export one, or check a mesh.")
+app.add_typer(scenes_app, name="scenes")
+
+
+@scenes_app.callback(invoke_without_command=True)
+def scenes(ctx: typer.Context,
+           export: Optional[str] = typer.Option(None, "--export", help="write this scene's ground-truth meshes (whole and observable) and instance table"),
            out: Path = typer.Option(Path("."), "--out", help="folder for --export"),
            seed: int = typer.Option(0, "--seed")) -> None:
     """List the built-in scenes, or export one's ground truth (whole and observable mesh PLY, instances Parquet)."""
+    if ctx.invoked_subcommand is not None:
+        return
     _setup_logging(False)
     try:
         from scanfleet.flows.local import export_scene, scene_summaries
@@ -74,6 +108,28 @@ def scenes(export: Optional[str] = typer.Option(None, "--export", help="write th
             return
         for line in scene_summaries(seed):
             typer.echo(line)
+    except ScanfleetError as exc:
+        _fail(exc)
+
+
+@scenes_app.command("check")
+def scenes_check(mesh: str = typer.Argument(..., help="a mesh file (PLY/OBJ/GLB, any supported layout) or a built-in scene name"),
+                 up_axis: str = typer.Option("auto", "--up-axis", help="z | y (Habitat) | auto (y for .glb/.gltf)"),
+                 scale: float = typer.Option(1.0, "--scale", help="metres per file unit (0.001 for millimetres)"),
+                 layout: str = typer.Option("auto", "--layout", help="auto | replica | habitat | scannet | sidefile"),
+                 picture: Optional[Path] = typer.Option(None, "--picture", help="top-down picture (default <name>_check.png here)"),
+                 verbose: bool = typer.Option(False, "--verbose", "-v")) -> None:
+    """Print a mesh's floor height, free and reachable floor area, rooms and instances per class; draw it top-down."""
+    _setup_logging(verbose)
+    try:
+        from scanfleet.flows.local import check_scene_file
+
+        lines, path, usable = check_scene_file(mesh, up_axis, scale, layout, picture)
+        for line in lines:
+            typer.echo(line)
+        typer.echo(f"picture      {path}")
+        if not usable:
+            raise typer.Exit(1)
     except ScanfleetError as exc:
         _fail(exc)
 
@@ -122,9 +178,13 @@ def _print_summary(result: dict) -> None:
 @app.command()
 def replay(paths: List[Path] = typer.Argument(..., help="ROS1 .bag files or ROS2 bag folders (several: one robot each)"),
            robots_from_namespaces: bool = typer.Option(False, "--robots-from-namespaces", help="robots from /tb0/, /tb1/ ... namespaces"),
-           frames_per_iteration: int = typer.Option(40, "--frames-per-iteration", help="frames over all robots per iteration (0: by time)"),
+           frames_per_iteration: Optional[int] = typer.Option(None, "--frames-per-iteration", help="frames over all robots per iteration (0: by time; default replay.frames_per_iteration)"),
            iteration_seconds: float = typer.Option(0.0, "--iteration-seconds", help="seconds of recording per iteration"),
            estimate_starts: bool = typer.Option(False, "--estimate-start-transforms", help="place robots by ICP of their first depth frames"),
+           robot_start: Optional[List[str]] = typer.Option(None, "--robot-start", help="NS=x,y,z,yaw_deg or NS=tx,ty,tz,qw,qx,qy,qz: "
+                                                            "a robot's start transform world <- odom (repeatable; see [[replay.robots]])"),
+           robot_extrinsic: Optional[List[str]] = typer.Option(None, "--robot-extrinsic", help="NS=tx,ty,tz,qw,qx,qy,qz: a robot's "
+                                                                "T265 -> camera extrinsic (repeatable)"),
            scene: Optional[str] = typer.Option("", "--scene", help="ground truth to measure against (for simulated recordings)"),
            preset: str = PresetOpt, out: Path = OutOpt, seed: Optional[int] = SeedOpt, set_: Optional[List[str]] = SetOpt,
            config: Optional[Path] = ConfigOpt, run_id: Optional[str] = typer.Option(None, "--run-id"),
@@ -142,6 +202,10 @@ def replay(paths: List[Path] = typer.Argument(..., help="ROS1 .bag files or ROS2
         base = build_run_config(None, None, preset, seed, set_, config)
         cfg = replay_config([str(p) for p in paths], base.to_dict(), robots_from_namespaces, frames_per_iteration, scene or "")
         cfg = apply_overrides(cfg, {"replay.iteration_seconds": iteration_seconds, "replay.estimate_start_transforms": estimate_starts})
+        if robot_start or robot_extrinsic:
+            from scanfleet.config import robots_with_cli_entries
+
+            cfg = apply_overrides(cfg, {"replay.robots": robots_with_cli_entries(cfg.replay.robots, robot_start or [], robot_extrinsic or [])})
         run_id = run_id or replay_run_id([str(p) for p in paths], cfg)
         result = _run(cfg, out, run_id, False, no_prefect, viewer, viewer_save)
     except ScanfleetError as exc:

@@ -120,6 +120,66 @@ class CaptureConfig:
 
 
 @dataclass(frozen=True)
+class SceneImportConfig:
+    """Reading a mesh file as the scene (Replica, HM3D / Habitat, ScanNet layouts or a side file; `scanfleet scenes check MESH`)."""
+
+    up_axis: str = "auto"
+    """The file's up axis: 'z', 'y' (Habitat, HM3D) or 'auto' (y for .glb/.gltf, whose standard is y up; z otherwise)."""
+    scale: float = 1.0
+    """Metres per file unit (0.001 for a mesh in millimetres)."""
+    layout: str = "auto"
+    """Where the labels are: 'auto' (found from the files beside the mesh), 'replica', 'habitat', 'scannet' or 'sidefile'."""
+    class_similarity: float = 0.75
+    """Cosine similarity (sentence encoder) at which a class name with no exact or synonym match takes its nearest
+    ScanNet200 label; below it the name is kept as open-vocabulary text."""
+
+    def validate(self) -> None:
+        _require(self.up_axis in ("auto", "z", "y"), f"scene_import.up_axis must be auto, z or y, not {self.up_axis!r}")
+        _require(self.scale > 0, "scene_import.scale must be a positive number of metres per file unit")
+        _require(self.layout in ("auto", "replica", "habitat", "scannet", "sidefile"),
+                 f"scene_import.layout must be auto, replica, habitat, scannet or sidefile, not {self.layout!r}")
+        _require(0.0 < self.class_similarity <= 1.0, "scene_import.class_similarity must be in (0, 1]")
+
+
+@dataclass(frozen=True)
+class ReplayRobotConfig:
+    """One recorded robot (a `[[replay.robots]]` table): its namespace, where its odometry frame sits in the world,
+    and its T265 -> camera extrinsic."""
+
+    namespace: str = ""
+    """Topic namespace of the robot (`/tb0`); empty for topics at the root (one robot per bag)."""
+    robot: int = -1
+    """Robot id; -1: the namespace's trailing number (robots_from_namespaces) or the entry's position."""
+    start: tuple[float, ...] = (0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
+    """Start transform world <- odom (where the T265 was at power-on): tx, ty, tz, qw, qx, qy, qz (metres), or
+    x, y, z, yaw_deg for a ground robot."""
+    t265_to_camera: tuple[float, ...] = ()
+    """Extrinsic T265 pose frame <- colour camera, tx, ty, tz, qw, qx, qy, qz; empty: replay.t265_to_camera."""
+
+    def start_matrix(self):
+        """The 4x4 start transform."""
+        import numpy as np
+
+        from scanfleet.geometry import pose_from_translation_quat
+
+        s = [float(v) for v in self.start]
+        if len(s) == 4:
+            yaw = np.radians(s[3])
+            return pose_from_translation_quat(np.array(s[:3]), np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]))
+        return pose_from_translation_quat(np.array(s[:3]), np.array(s[3:]))
+
+    def validate(self) -> None:
+        _require(len(self.start) in (4, 7), f"replay.robots[{self.namespace or self.robot}].start needs 7 numbers "
+                 "(tx, ty, tz, qw, qx, qy, qz) or 4 (x, y, z, yaw_deg)")
+        _require(len(self.t265_to_camera) in (0, 7), f"replay.robots[{self.namespace or self.robot}].t265_to_camera needs "
+                 "7 numbers: tx, ty, tz, qw, qx, qy, qz")
+        for name, q in (("start", self.start[3:] if len(self.start) == 7 else ()), ("t265_to_camera", self.t265_to_camera[3:])):
+            norm = sum(float(x) ** 2 for x in q) ** 0.5
+            _require(not q or abs(norm - 1.0) < 1e-3, f"replay.robots[{self.namespace or self.robot}].{name}: the quaternion "
+                     f"{tuple(q)} is not unit length (norm {norm:.4f}); normalise it")
+
+
+@dataclass(frozen=True)
 class ReplayConfig:
     """Replaying recorded robots (ROS1 .bag, ROS2 sqlite3/mcap folders) through the same iteration DAG."""
 
@@ -127,8 +187,10 @@ class ReplayConfig:
     """Bag files or ROS2 bag folders; several paths are one robot each (robot id = position)."""
     robots_from_namespaces: bool = False
     """Find robots from topic namespaces (/tb0/..., /tb1/...) instead of one robot per path."""
-    frames_per_iteration: int = 40
-    """Frames over all robots grouped into one iteration, in time order (0: group by iteration_seconds)."""
+    frames_per_iteration: int = 60
+    """Frames over all robots grouped into one iteration, in time order (0: group by iteration_seconds). Each iteration
+    trains 3DGS for gaussians.steps steps and runs the planner stages, so fewer, larger iterations replay faster
+    (bench/bench_replay.py)."""
     iteration_seconds: float = 0.0
     """Group frames into iterations of this many seconds of recording (used when frames_per_iteration is 0)."""
     estimate_start_transforms: bool = False
@@ -142,8 +204,39 @@ class ReplayConfig:
     ROS-body-to-optical axis change with zero offset: measure your mount."""
     undistort: bool = True
     """Undistort colour and depth on ingest when camera_info carries distortion."""
+    robots: tuple[ReplayRobotConfig, ...] = ()
+    """Per-robot start transforms and extrinsics: `[[replay.robots]]` tables in a TOML/JSON config (namespace, start,
+    t265_to_camera) or `--robot-start NS=...` on the command line. With estimate_start_transforms they are ICP's initial
+    guesses."""
+    icp_min_fitness: float = 0.6
+    """ICP start estimation: least share of a robot's points with a match within 0.25 m, else the run stops."""
+    icp_max_rmse_m: float = 0.03
+    """ICP start estimation: largest point-to-plane RMSE (metres) of those matches, else the run stops."""
+    icp_min_overlap: float = 0.4
+    """ICP start estimation: least share of a robot's points within 0.1 m of the reference after alignment."""
+    image_width_limit: int = 160
+    """Frames wider than this are downscaled by an integer factor on reading (640 x 480 -> 160 x 120; block-mean colour,
+    block-median depth), the resolution the maps' defaults are tuned for; 0 keeps the recorded resolution."""
+    keyframe_translation_m: float = 0.15
+    """A robot's frame is replayed when its camera moved at least this far since its last replayed frame (or turned
+    keyframe_rotation_deg); both 0 replay every frame."""
+    keyframe_rotation_deg: float = 15.0
+    """See keyframe_translation_m: the turn, degrees, that makes a frame a keyframe."""
+    background_read: bool = True
+    """Read and decode the recording in a background thread while the first iterations run."""
 
     def validate(self) -> None:
+        for r in self.robots:
+            r.validate()
+        ids = [r.robot for r in self.robots if r.robot >= 0]
+        _require(len(set(ids)) == len(ids), f"replay.robots has duplicate robot ids {ids}")
+        names = [r.namespace for r in self.robots if r.namespace]
+        _require(len(set(names)) == len(names), f"replay.robots has duplicate namespaces {names}")
+        _require(self.image_width_limit >= 0, "replay.image_width_limit must be >= 0 pixels (0: no downscaling)")
+        _require(self.keyframe_translation_m >= 0 and self.keyframe_rotation_deg >= 0,
+                 "replay.keyframe_translation_m and keyframe_rotation_deg must be >= 0 (0 and 0 replay every frame)")
+        _require(0 <= self.icp_min_fitness <= 1 and 0 <= self.icp_min_overlap <= 1 and self.icp_max_rmse_m > 0,
+                 "replay.icp_min_fitness and icp_min_overlap must be in [0, 1], icp_max_rmse_m positive")
         _require(self.frames_per_iteration >= 0, "replay.frames_per_iteration must be >= 0")
         _require(self.frames_per_iteration > 0 or self.iteration_seconds > 0,
                  "replay needs frames_per_iteration > 0 or iteration_seconds > 0")
@@ -1113,6 +1206,7 @@ class RunConfig:
     robot: RobotConfig = field(default_factory=RobotConfig)
     capture: CaptureConfig = field(default_factory=CaptureConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
+    scene_import: SceneImportConfig = field(default_factory=SceneImportConfig)
     ingest: IngestConfig = field(default_factory=IngestConfig)
     tsdf: TsdfConfig = field(default_factory=TsdfConfig)
     occupancy: OccupancyConfig = field(default_factory=OccupancyConfig)
@@ -1214,6 +1308,18 @@ def _coerce(value: Any, target: Any, key: str) -> Any:
         if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):
             return None
         return _coerce(value, args[0], key)
+    if isinstance(target, type) and dataclasses.is_dataclass(target):  # a table, e.g. one [[replay.robots]] entry
+        if isinstance(value, target):
+            return value
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key}: expected a table of {', '.join(f.name for f in fields(target))}, not {value!r}")
+        names = [f.name for f in fields(target)]
+        result = target()
+        for name, item in value.items():
+            if name not in names:
+                raise ConfigError(f"unknown key {name!r} in {key}" + _suggest_key(f"{key}.", name, names))
+            result = replace(result, **{name: _coerce(item, _resolve_type(target, name), f"{key}.{name}")})
+        return result
     if origin is tuple:
         if isinstance(value, str):  # "a,b" or "[a, b]" / "(a, b)" as typed on a command line
             text = value.strip()
@@ -1330,6 +1436,26 @@ def load_config_file(path: str | Path) -> dict[str, Any]:
         return _flatten(data)
     except RecursionError:
         raise ConfigError(f"config file {path} is nested too deeply; config keys are at most section.sub.key") from None
+
+
+def robots_with_cli_entries(robots: tuple[ReplayRobotConfig, ...], starts: list[str], extrinsics: list[str]) -> list[dict]:
+    """replay.robots with `--robot-start NS=...` / `--robot-extrinsic NS=...` applied (a namespace's entry is updated or added)."""
+    entries = [dataclasses.asdict(r) for r in robots]
+
+    def entry(namespace: str) -> dict:
+        for e in entries:
+            if e["namespace"].strip("/") == namespace.strip("/"):
+                return e
+        entries.append(dataclasses.asdict(ReplayRobotConfig(namespace=namespace)))
+        return entries[-1]
+
+    for option, items, key in (("--robot-start", starts, "start"), ("--robot-extrinsic", extrinsics, "t265_to_camera")):
+        for item in items:
+            if "=" not in item:
+                raise ConfigError(f"{option} {item!r}: expected NAMESPACE=numbers, for example {option} /tb1=2.0,0.5,0,90")
+            namespace, numbers = item.split("=", 1)
+            entry(namespace.strip())[key] = _coerce(numbers, tuple[float, ...], option)
+    return entries
 
 
 def config_from_dict(data: dict[str, Any]) -> RunConfig:

@@ -14,23 +14,26 @@ import numpy as np
 import open3d as o3d
 import pyarrow.parquet as pq
 
-from scanfleet.config import RunConfig
+from scanfleet.config import RunConfig, SceneImportConfig
 from scanfleet.configure import build_config
 from scanfleet.datasets.bag_writer import write_bag
 from scanfleet.datasets.colmap_io import export_colmap, export_nerfstudio
 from scanfleet.datasets.scenes import list_scenes, load_scene
-from scanfleet.errors import InputError, StoreError
+from scanfleet.datasets.scenes.check import check_scene
+from scanfleet.errors import ConfigError, InputError, StoreError
 from scanfleet.frames import Frame
 from scanfleet.inspect import Run
+from scanfleet.plots import save_scene_check
 from scanfleet.run import dag
 from scanfleet.run.captures import scripted_capture
 from scanfleet.run.pipeline import default_run_id, resume_config, run_reconstruction
 from scanfleet.run.rerun import rerun
 from scanfleet.stages.tsdf import tables_to_mesh
+from scanfleet.stages.vocabulary import embed_texts
 from scanfleet.viewer import make_viewer
 
 __all__ = ["default_run_id", "resume_config", "rerun", "run_inline", "run_frames", "capture_frames", "record_bag",
-           "export_run", "scene_summaries", "export_scene", "describe_dag"]
+           "export_run", "scene_summaries", "export_scene", "check_scene_file", "describe_dag"]
 
 
 def run_inline(config: RunConfig, out_dir: str | Path, run_id: str | None = None, resume: bool = False,
@@ -121,6 +124,20 @@ def export_scene(name: str, out: str | Path, seed: int = 0) -> list[Path]:
     pq.write_table(scene.instances_table(), table_path)
     observable_mesh, picture = export_observable(scene, out, ObservableSettings.from_config(build_config("default")))
     return [mesh_path, table_path, observable_mesh, picture]
+
+
+def check_scene_file(mesh: str, up_axis: str = "auto", scale: float = 1.0, layout: str = "auto",
+                     picture: str | Path | None = None) -> tuple[list[str], Path, bool]:
+    """`scanfleet scenes check`: the report's lines, the top-down picture written, and whether a robot can stand anywhere."""
+    options = SceneImportConfig(up_axis=up_axis, scale=scale, layout=layout)
+    try:
+        options.validate()
+    except ConfigError as exc:
+        raise ConfigError(str(exc).replace("scene_import.", "--").replace("up_axis", "up-axis")) from None
+    scene = load_scene(mesh, mesh_options=options, encode=embed_texts)
+    report = check_scene(scene)
+    path = save_scene_check(scene, report, Path(picture) if picture else Path(f"{scene.name}_check.png"))
+    return report.lines(), path, report.usable
 
 
 def describe_dag(fmt: str = "text", png: str | Path | None = None) -> str:

@@ -21,7 +21,11 @@ import pyarrow as pa
 
 from scanfleet.config import ReplayConfig, RunConfig
 from scanfleet.datasets.bag_config import BagConfig, Extrinsic
-from scanfleet.datasets.bags import BagFrameSource, estimate_start_transforms, group_frames
+from scanfleet.datasets.bag_config import RobotBagConfig
+from scanfleet.datasets.bags import BagFrameSource, group_frames
+from scanfleet.datasets.bags.background import BackgroundGroups
+from scanfleet.datasets.bags.keyframes import downscale_factor, downscale_frame, motion_keyframes
+from scanfleet.datasets.bags.start_transforms import resolve_start_transforms
 from scanfleet.datasets.scenes import load_scene
 from scanfleet.datasets.simulator import SimulatorSource, sweep_trajectory
 from scanfleet.datasets.trajectory import load_trajectory, viewpoints_table
@@ -29,7 +33,9 @@ from scanfleet.errors import InputError
 from scanfleet.frames import Frame
 from scanfleet.geometry import backproject, viewpoints_to_poses
 from scanfleet.metrics import FreeSpaceOracle
+from scanfleet.plots import save_replay_starts
 from scanfleet.stages.robots import spin_viewpoints, start_viewpoints, validate_start_poses
+from scanfleet.stages.vocabulary import embed_texts
 
 log = logging.getLogger(__name__)
 
@@ -59,27 +65,64 @@ class ScriptedCapture:
 class ReplayCapture:
     """Recorded frames grouped into iterations in time order; the views are the recorded poses."""
 
-    def __init__(self, groups: list[list[Frame]], identity: dict[str, Any], scene=None, margin: float = 0.5):
+    def __init__(self, groups, identity: dict[str, Any], scene=None, margin: float = 0.5, bounds: np.ndarray | None = None):
+        """groups: a list of frame lists, or a BackgroundGroups being read (then bounds, or a scene, must be given)."""
+        self._identity = json.dumps(identity, sort_keys=True, default=str)
+        self.scene = scene
+        if hasattr(groups, "get"):  # read in the background: the first iterations run while the rest is decoded
+            self.groups = groups
+            self.bounds = scene.bounds if scene is not None else np.asarray(bounds, float)
+            return
         if not groups or not any(groups):
             raise InputError("the recording has no usable frames (see the read report above)")
         self.groups = [g for g in groups if g]
-        self._identity = json.dumps(identity, sort_keys=True, default=str)
-        self.scene = scene
         self.bounds = scene.bounds if scene is not None else recorded_bounds([f for g in self.groups for f in g], margin)
 
     def identity(self) -> str:
         return self._identity
 
+    def _group(self, iteration: int) -> list[Frame] | None:
+        if hasattr(self.groups, "get"):
+            group = self.groups.get(iteration)
+            if group is None and iteration == 0:
+                raise InputError("the recording has no usable frames (see the read report above)")
+            return group
+        return self.groups[iteration] if iteration < len(self.groups) else None
+
     def views(self, iteration: int) -> pa.Table | None:
-        if iteration >= len(self.groups):
+        group = self._group(iteration)
+        if group is None:
+            draw = self.__dict__.pop("_draw_at_end", None)
+            if draw is not None:
+                draw(self.groups.all())
             return None
-        group = self.groups[iteration]
         return viewpoints_table(np.array([f.robot for f in group], np.int32), np.stack([f.pose for f in group]),
                                 np.array([f.time_ns for f in group], np.int64))
 
+    def record(self, store) -> None:
+        """Write the start transforms chosen to the manifest and draw the robots' odometry in the world
+        (final/replay_start_transforms.png)."""
+        starts = getattr(self, "start_transforms", None)
+        if not starts:
+            return
+        store.update_manifest(replay_start_transforms=starts)
+
+        def draw(groups) -> None:
+            tracks: dict[int, list[np.ndarray]] = {}
+            for group in groups:
+                for f in group:
+                    tracks.setdefault(int(f.robot), []).append(f.pose[:3, 3])
+            save_replay_starts(store.final_dir / "replay_start_transforms.png", {r: np.stack(p) for r, p in tracks.items()},
+                               starts, title=store.run_id)
+
+        if hasattr(self.groups, "get"):
+            self._draw_at_end = draw  # once the background reader has read every frame (views() returns None)
+        else:
+            draw(self.groups)
+
     def frames(self, iteration: int, views: pa.Table, first_frame_index: int) -> list[Frame]:
         out = []
-        for offset, f in enumerate(self.groups[iteration]):
+        for offset, f in enumerate(self._group(iteration)):
             out.append(Frame(f.robot, f.time_ns, f.pose, f.intrinsics, f.rgb, f.depth, f.instance, first_frame_index + offset))
         return out
 
@@ -98,34 +141,67 @@ def recorded_bounds(frames: list[Frame], margin: float = 0.5, stride: int = 8) -
 
 
 def bag_config(replay: ReplayConfig) -> BagConfig:
-    """The bag reader's settings from the replay config section."""
+    """The bag reader's settings from the replay config section, with each [[replay.robots]] entry's start and extrinsic."""
     t = replay.t265_to_camera
-    return BagConfig(robots_from_namespaces=replay.robots_from_namespaces, t265_to_camera=Extrinsic(tuple(t[:3]), tuple(t[3:])),
+    robots = tuple(RobotBagConfig(robot=r.robot if r.robot >= 0 or replay.robots_from_namespaces else k,
+                                  namespace=r.namespace, start=Extrinsic.from_matrix(r.start_matrix()),
+                                  t265_to_camera=(Extrinsic(tuple(r.t265_to_camera[:3]), tuple(r.t265_to_camera[3:]))
+                                                  if r.t265_to_camera else None))
+                   for k, r in enumerate(replay.robots))
+    return BagConfig(robots=robots, robots_from_namespaces=replay.robots_from_namespaces,
+                     t265_to_camera=Extrinsic(tuple(t[:3]), tuple(t[3:])),
                      color_depth_tolerance_s=replay.color_depth_tolerance_s, pose_tolerance_s=replay.pose_tolerance_s,
                      undistort=replay.undistort)
 
 
 def bag_replay_capture(paths: list[str], frames_per_iteration: int | None, iteration_seconds: float | None,
-                       robots_from_namespaces: bool = False, scene=None, bag_config=None, estimate_starts: bool = False):
-    """A ReplayCapture over ROS bags, with the read report (and ICP residuals when start poses are estimated)."""
+                       robots_from_namespaces: bool = False, scene=None, bag_config=None, estimate_starts: bool = False,
+                       icp_limits: tuple[float, float, float] = (0.6, 0.03, 0.4), width_limit: int = 0,
+                       keyframes: tuple[float, float] = (0.0, 0.0), background: bool = False):
+    """A ReplayCapture over ROS bags, with the read report and the start transforms chosen (ICP-checked when estimated).
+
+    icp_limits: least fitness, largest point-to-plane RMSE (m) and least overlap an ICP start must reach; width_limit:
+    frames wider than this are downscaled (0: never); keyframes: (metres, degrees) a robot must move or turn for its
+    next frame to be replayed; background: read the bag in a thread while the first iterations run."""
     source = BagFrameSource(paths if len(paths) > 1 else paths[0], bag_config, robots_from_namespaces=robots_from_namespaces)
-    residuals = {}
-    if estimate_starts:
-        estimates = estimate_start_transforms(source)
-        source = source.with_start_transforms({r: e.transform for r, e in estimates.items()})
-        residuals = {r: {"fitness": e.fitness, "plane_rmse_m": e.plane_rmse, "inlier_rmse_m": e.inlier_rmse} for r, e in estimates.items()}
-        for r, res in residuals.items():
-            log.info("robot %d start transform by ICP: fitness %.2f, point-to-plane RMSE %.3f m", r, res["fitness"], res["plane_rmse_m"])
-    frames = source.frames()
-    log.info("read %d frames: %s", len(frames), source.report.summary())
-    groups = list(group_frames(frames, iteration_seconds=iteration_seconds, frames_per_iteration=frames_per_iteration))
+    source, starts = resolve_start_transforms(source, estimate_starts, *icp_limits)
+    for record in starts:
+        log.info("robot %d%s start (world <- odom) from %s: %s", record["robot"],
+                 f" ({record['namespace']})" if record["namespace"] else "", record["source"],
+                 ", ".join(f"{v:.3f}" for v in record["start"]))
+    counts: dict[str, int] = {}
+
+    def frames():
+        for f in motion_keyframes(source, keyframes[0], keyframes[1], counts):
+            yield downscale_frame(f, downscale_factor(f.intrinsics.width, width_limit))
+        log.info("read %d frames (%d replayed as keyframes, %d dropped as too close to the last): %s",
+                 counts.get("kept", 0) + counts.get("dropped", 0), counts.get("kept", 0), counts.get("dropped", 0),
+                 source.report.summary())
+
+    groups = group_frames(frames(), iteration_seconds=iteration_seconds, frames_per_iteration=frames_per_iteration)
     stats = [{"path": str(Path(p).resolve()), "size": Path(p).stat().st_size if Path(p).is_file() else
               sum(q.stat().st_size for q in Path(p).rglob("*") if q.is_file()),
               "mtime_ns": Path(p).stat().st_mtime_ns} for p in paths]
     identity = {"kind": "bag", "bags": stats, "config": repr(bag_config), "namespaces": robots_from_namespaces,
                 "frames_per_iteration": frames_per_iteration, "iteration_seconds": iteration_seconds,
-                "estimated_starts": residuals}
-    return ReplayCapture(groups, identity, scene), source.report, residuals
+                "start_transforms": starts, "width_limit": width_limit, "keyframes": list(keyframes)}
+    if background:
+        bounds = None if scene is not None else odometry_bounds(source.camera_tracks())
+        capture = ReplayCapture(BackgroundGroups(groups), identity, scene, bounds=bounds)
+    else:
+        capture = ReplayCapture(list(groups), identity, scene)
+    capture.start_transforms = starts
+    capture.time_span_ns = source.time_span()  # the progress bar counts seconds of recording
+    residuals = {r["robot"]: {k: r[k] for k in ("fitness", "plane_rmse_m", "overlap") if k in r} for r in starts if "fitness" in r}
+    return capture, source.report, residuals
+
+
+def odometry_bounds(tracks: dict, reach: float = 4.0, below: float = 1.5, above: float = 2.0) -> np.ndarray:
+    """(2, 3) box for a recording read in the background (its depth is not known yet): the camera positions from
+    odometry, widened by `reach` metres sideways, `below` down and `above` up."""
+    positions = np.concatenate([poses[:, :3, 3] for _, poses in tracks.values() if len(poses)])
+    lo, hi = positions.min(axis=0), positions.max(axis=0)
+    return np.stack([lo - np.array([reach, reach, below]), hi + np.array([reach, reach, above])])
 
 
 class PlannerCapture:
@@ -160,7 +236,7 @@ def scripted_capture(config: RunConfig):
     """The simulator capture of a run: a sweep of the scene's rooms or a trajectory file, batched per iteration."""
     cap = config.capture
     trajectory = load_trajectory(cap.trajectory, n_robots=config.robots) if cap.source == "trajectory" else None
-    scene = load_scene(config.scene, seed=config.seed)
+    scene = load_scene(config.scene, seed=config.seed, mesh_options=config.scene_import, encode=embed_texts)
     if trajectory is None:
         trajectory = sweep_trajectory(scene, config.robots, cap, config.robot)
     if len(trajectory) == 0:
@@ -171,7 +247,7 @@ def scripted_capture(config: RunConfig):
 
 def planner_capture(config: RunConfig):
     """The autonomous capture: robots start at the scene's start poses (validated) and follow the planner."""
-    scene = load_scene(config.scene, seed=config.seed)
+    scene = load_scene(config.scene, seed=config.seed, mesh_options=config.scene_import, encode=embed_texts)
     starts = start_viewpoints(scene.start_poses(config.robots, config.robot.footprint_radius), config.robot, scene.floor_z)
     lo, hi = scene.bounds
     validate_start_poses(starts, lo, hi, config.robot, FreeSpaceOracle(scene).is_free, scene.floor_z)
@@ -187,7 +263,9 @@ def build_capture(config: RunConfig):
     rp = config.replay
     if not rp.paths:
         raise InputError("capture.source='replay' needs replay.paths (scanfleet replay PATH ...)")
-    scene = load_scene(config.scene, seed=config.seed) if config.scene else None
+    scene = load_scene(config.scene, seed=config.seed, mesh_options=config.scene_import, encode=embed_texts) if config.scene else None
     capture, _, _ = bag_replay_capture(list(rp.paths), rp.frames_per_iteration or None, rp.iteration_seconds or None,
-                                       rp.robots_from_namespaces, scene, bag_config(rp), rp.estimate_start_transforms)
+                                       rp.robots_from_namespaces, scene, bag_config(rp), rp.estimate_start_transforms,
+                                       (rp.icp_min_fitness, rp.icp_max_rmse_m, rp.icp_min_overlap), rp.image_width_limit,
+                                       (rp.keyframe_translation_m, rp.keyframe_rotation_deg), rp.background_read)
     return capture
