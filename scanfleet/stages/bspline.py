@@ -49,7 +49,7 @@ from scipy.optimize import minimize
 
 from scanfleet.config import BsplineConfig, PathConfig
 from scanfleet.stages.esdf import Esdf
-from scanfleet.stages.trajectories import (Leg, MotionProfile, SampledTrajectory, insert_stop, leg_paths, polyline_backend,
+from scanfleet.stages.trajectories import (Leg, MotionProfile, SampledTrajectory, cusp_samples, insert_stop, leg_paths, polyline_backend,
                                            polyline_length, polyline_profile, profile_accelerations, resample_path,
                                            sample_to_rest, speed_profile)
 from scanfleet.stages.robots import RobotModel
@@ -257,6 +257,7 @@ def fit_spline(points: np.ndarray, waypoint_s: np.ndarray, durations: np.ndarray
     kappa[ok] = np.abs(d1[ok, 0] * d2[ok, 1] - d1[ok, 1] * d2[ok, 0]) / norm[ok] ** 3
     event_s = np.interp(t_knots[1:] / h, check, s)
     s, xy, kappa, stops = insert_stop(s, xy, kappa, stop_length)
+    stops |= cusp_samples(xy)  # out and back through a task: at rest where the path reverses
     cap = None
     if turn_times is not None:
         starts = np.concatenate([[0.0], event_s[:-1]])

@@ -239,6 +239,26 @@ def leg_paths(start: np.ndarray, legs: list[Leg], cfg: PathConfig, lookahead: fl
     return out, False
 
 
+def cusp_samples(xy: np.ndarray, min_turn_rad: float = 0.5 * np.pi) -> np.ndarray:
+    """(S,) flags of the samples of a sampled path (S, 2) m where it turns back by more than min_turn_rad.
+
+    A spline through a task that the next leg leaves the way it came has a cusp there: its tangent vanishes
+    between two samples, so the sampled curvature misses it and the profile would reverse at speed. The robot
+    has to stop there (zero-length chords are skipped, so a cusp split by a repeated point is found too).
+    """
+    xy = np.asarray(xy, float)
+    out = np.zeros(len(xy), bool)
+    chords = np.diff(xy, axis=0)
+    length = np.linalg.norm(chords, axis=1)
+    idx = np.flatnonzero(length > 1e-9)
+    if len(idx) < 2:
+        return out
+    unit = chords[idx] / length[idx, None]
+    sharp = (unit[:-1] * unit[1:]).sum(axis=1) < np.cos(min_turn_rad)
+    out[idx[1:][sharp]] = True  # chord j starts at sample j: the turn is where the later chord starts
+    return out
+
+
 def insert_stop(s: np.ndarray, xy: np.ndarray, curvature: np.ndarray, stop_length: float | None):
     """Arc lengths, points and curvatures with a sample at stop_length (m) inserted, and the (S,) flags of stops there."""
     stops = np.zeros(len(s), bool)

@@ -296,3 +296,31 @@ def test_limits_hold_along_every_executed_trajectory(backend):
         assert np.abs(np.diff(traj.states[:, 3])).max() <= MODEL.yaw_rate * cfg.trajectory_dt + 1e-6
 
 
+
+
+@pytest.mark.parametrize("backend", ["bspline", "polyline"])
+def test_a_task_left_the_way_the_robot_came_is_a_stop(backend):
+    """Out to a task and back along the same line: the spline has a cusp at the task, where the robot must be at
+    rest (it reversed at speed before, 10 m/s^2 by divided differences; found in `make run`'s apartment run)."""
+    states = np.full((60, 40, 25), FREE, np.int8)
+    states[:, :, 0] = OCCUPIED
+    states[[0, -1], :, :] = OCCUPIED
+    states[:, [0, -1], :] = OCCUPIED
+    start = np.array([0.8, 1.5, 1.0, 0.0, 0.0])
+    esdf = esdf_of(states, start[None, :2])
+    out, back = np.array([3.5, 1.5, 1.0, 0.0, 0.0]), np.array([1.5, 1.5, 1.0, math.pi, 0.0])
+    legs = [Leg(np.stack([start[:2], out[:2]]), out, 1), Leg(np.stack([out[:2], back[:2]]), back, 2)]
+    cfg = PathConfig(l_exec=20.0, max_views_per_robot=200, trajectory_backend=backend)
+    traj = trajectory_backend(cfg, esdf, BsplineConfig())(start, legs, MODEL, cfg)
+    speed, acc = executed_kinematics(traj)
+    assert traj.length_m > 4.5
+    assert acc.max() <= MODEL.a_max * 1.05, acc.max()
+
+
+def test_cusp_samples_flags_where_a_path_turns_back():
+    """The sample where a sampled path reverses is flagged, also across a repeated point; gentle turns are not."""
+    from scanfleet.stages.trajectories import cusp_samples
+
+    xy = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [2.0, 0.0], [1.0, 0.1], [1.0, 1.0], [1.5, 2.0]])
+    assert cusp_samples(xy).tolist() == [False, False, False, True, False, False, False]
+    assert not cusp_samples(np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.5], [3.0, 1.5]])).any()
