@@ -164,18 +164,18 @@ def compute_observable(scene, settings: ObservableSettings, progress: bool = Tru
     seen_face = np.zeros(scene.n_faces, bool)
     open_points = np.arange(len(points))
     for station in tqdm(stations, desc=f"observable {scene.name}", unit="station", disable=not progress):
-        todo = open_points[~seen_face[point_face[open_points]]]
-        if not len(todo):
+        unseen = open_points[~seen_face[point_face[open_points]]]
+        if not len(unseen):
             break
-        open_points = todo
-        d = points[todo] - station
+        open_points = unseen
+        d = points[unseen] - station
         dist = np.linalg.norm(d, axis=1)
         ok = (dist >= settings.min_range) & (dist <= settings.max_range)
         sin_elev = d[:, 2] / np.maximum(dist, 1e-12)
         ok &= (sin_elev >= sin_lo) & (sin_elev <= sin_hi)
         if not two_sided:
-            ok &= np.einsum("ij,ij->i", normals[todo], d) < 0  # the station is in front of the face
-        candidates = todo[ok]
+            ok &= np.einsum("ij,ij->i", normals[unseen], d) < 0  # the station is in front of the face
+        candidates = unseen[ok]
         if not len(candidates):
             continue
         direction = d[ok] / dist[ok, None]

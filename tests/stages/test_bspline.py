@@ -23,6 +23,15 @@ ROBOT = RobotConfig()
 MODEL = RobotModel.from_config(ROBOT)
 
 
+def walled_box():
+    """A free 3 x 2 m box (0.05 m cells, 60 x 40 x 25) with a floor and four walls."""
+    states = np.full((60, 40, 25), FREE, np.int8)
+    states[:, :, 0] = OCCUPIED
+    states[[0, -1], :, :] = OCCUPIED
+    states[:, [0, -1], :] = OCCUPIED
+    return states
+
+
 def esdf_of(states, robots_xy):
     grid = OccupancyGrid(np.zeros(3), states.shape, OccupancyConfig(resolution=RES))
     grid.observed[...] = states != UNKNOWN
@@ -183,10 +192,7 @@ def test_config_validation_and_unknown_backend():
 
 
 def test_one_spline_passes_through_several_tasks_without_stopping():
-    states = np.full((60, 40, 25), FREE, np.int8)
-    states[:, :, 0] = OCCUPIED
-    states[[0, -1], :, :] = OCCUPIED
-    states[:, [0, -1], :] = OCCUPIED
+    states = walled_box()
     start = np.array([0.8, 0.8, 1.0, 0.0, 0.0])
     esdf = esdf_of(states, start[None, :2])
     targets = [np.array([2.5, 0.8, 1.0, 0.0, 0.0]), np.array([4.0, 1.5, 1.0, 0.4, 0.0]), np.array([4.5, 3.0, 1.0, 1.2, -0.2])]
@@ -271,10 +277,7 @@ def executed_kinematics(traj):
 def test_limits_hold_along_every_executed_trajectory(backend):
     """Both backends under v_max and a_max: on the rows every trajectory_dt and views every 0.4 s, tasks with turns,
     the cut at L_exec or by the view cap, and the robot at rest at the start and where its motion ends."""
-    states = np.full((60, 40, 25), FREE, np.int8)
-    states[:, :, 0] = OCCUPIED
-    states[[0, -1], :, :] = OCCUPIED
-    states[:, [0, -1], :] = OCCUPIED
+    states = walled_box()
     start = np.array([0.8, 0.8, 1.0, 0.0, 0.0])
     esdf = esdf_of(states, start[None, :2])
     targets = [np.array([2.5, 0.8, 1.0, 2.5, 0.0]), np.array([4.0, 1.5, 1.0, 0.4, 0.0]), np.array([4.5, 3.0, 1.0, -1.2, -0.2]),
@@ -302,10 +305,7 @@ def test_limits_hold_along_every_executed_trajectory(backend):
 def test_a_task_left_the_way_the_robot_came_is_a_stop(backend):
     """Out to a task and back along the same line: the spline has a cusp at the task, where the robot must be at
     rest (it reversed at speed before, 10 m/s^2 by divided differences; found in `make run`'s apartment run)."""
-    states = np.full((60, 40, 25), FREE, np.int8)
-    states[:, :, 0] = OCCUPIED
-    states[[0, -1], :, :] = OCCUPIED
-    states[:, [0, -1], :] = OCCUPIED
+    states = walled_box()
     start = np.array([0.8, 1.5, 1.0, 0.0, 0.0])
     esdf = esdf_of(states, start[None, :2])
     out, back = np.array([3.5, 1.5, 1.0, 0.0, 0.0]), np.array([1.5, 1.5, 1.0, math.pi, 0.0])
