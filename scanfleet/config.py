@@ -777,6 +777,10 @@ class GaussianUpdateConfig:
     200 pay on the autonomous apartment run (23.4 dB held-out PSNR against 22.2, 23.9 with keyframe_sample=64) but
     make the studio sweep's online curve unstable (a dip of 8 dB in its seventh iteration, which trains 200 steps on
     a few new frames), so the default stays 40: `--set gaussians.steps=200 --set gaussians.keyframe_sample=64`."""
+    steps_per_new_frame: float = 0.0
+    """Extra Adam steps per new frame of the update, on top of `steps`: an update of 120 new frames (make run's
+    iterations) then trains each of them as often as one of 10 frames does, and one of a few frames does not overfit
+    them with a fixed large step count."""
     frames_per_step: int = 1
     """Frames rendered (and their losses summed) per Adam step."""
     keyframe_sample: int = 16
@@ -845,6 +849,7 @@ class GaussianUpdateConfig:
     def validate(self) -> None:
         _require(0 <= self.sh_degree <= 3, "gaussians.sh_degree must be 0..3")
         _require(self.max_gaussians >= 1, "gaussians.max_gaussians must be at least 1")
+        _require(self.steps_per_new_frame >= 0, "gaussians.steps_per_new_frame must be >= 0")
         _require(self.steps >= 0 and self.frames_per_step >= 1 and self.keyframe_sample >= 0, "gaussians.steps, frames_per_step, keyframe_sample must be >= 0 (frames_per_step >= 1)")
         _require(0 <= self.new_frame_share <= 1, "gaussians.new_frame_share must be in [0, 1]")
         _require(0 <= self.densify_fraction <= 1 and 0 < self.densify_at < 1 and self.densify_split_scale > 0,

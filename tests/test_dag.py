@@ -96,3 +96,18 @@ def test_png(tmp_path):
     path = tmp_path / "dag.png"
     dag.save_png(path)
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_label_tables_join_the_segment_stage_key(monkeypatch, tmp_path):
+    from scanfleet.run import dag
+
+    segment_before, ingest_before = dag.stage("segment").code_version(), dag.stage("ingest").code_version()
+    copy = tmp_path / "data"
+    copy.mkdir()
+    for name in ("label_map.tsv", "scannet200_labels.tsv"):
+        (copy / name).write_bytes((dag.PACKAGE_ROOT / "data" / name).read_bytes())
+    monkeypatch.setattr(dag, "PACKAGE_ROOT", tmp_path)
+    assert dag.stage("segment").code_version() == segment_before  # same content, same key
+    (copy / "label_map.tsv").write_bytes((copy / "label_map.tsv").read_bytes() + b"# edited\n")
+    assert dag.stage("segment").code_version() != segment_before
+    assert dag.stage("ingest").code_version() == ingest_before  # a stage without data files is unaffected

@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[1] / "scanfleet"
 LAYERS = {
     "core": ("scanfleet", "scanfleet.errors", "scanfleet.geometry", "scanfleet.config", "scanfleet.configure",
              "scanfleet.variants", "scanfleet.schema", "scanfleet.frames", "scanfleet.limits",
-             "scanfleet.determinism"),
+             "scanfleet.determinism", "scanfleet.hashing"),
     "store": ("scanfleet.store",),
     "stages": ("scanfleet.stages", "scanfleet.models"),  # models: the packaged perception models the proposers run
     "sources": ("scanfleet.datasets",),

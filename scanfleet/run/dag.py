@@ -10,9 +10,11 @@ these declarations only, so a definition a stage depends on cannot be left out o
 
 from __future__ import annotations
 
+import hashlib
 import importlib
 import json
 from dataclasses import dataclass
+from pathlib import Path
 from types import ModuleType
 
 from scanfleet.config import RunConfig
@@ -38,6 +40,8 @@ class StageSpec:
     """The scene's floor height joins the cache key (the planner's stages read it)."""
     when: str = "always"
     """When the stage runs in an iteration (documentation, drawn by `scanfleet dag`)."""
+    data: tuple[str, ...] = ()
+    """Package data files (under scanfleet/) whose content joins the cache key, e.g. a stored label table."""
 
     def config_json(self, config: RunConfig, floor_z: float | None = None) -> str:
         """Canonical JSON of the stage's config sections (one section alone: that section's JSON)."""
@@ -49,12 +53,22 @@ class StageSpec:
         return json.dumps(data, sort_keys=True)
 
     def code_version(self) -> str:
-        """Hash of the source of the stage's code modules."""
-        return code_version(*(code_module(name) for name in self.code))
+        """Hash of the source of the stage's code modules and of its data files."""
+        version = code_version(*(code_module(name) for name in self.code))
+        if not self.data:
+            return version
+        digest = hashlib.sha256(version.encode())
+        for name in self.data:
+            digest.update(name.encode() + b"\0" + (PACKAGE_ROOT / name).read_bytes())
+        return digest.hexdigest()[:16]
 
     def all_outputs(self) -> tuple[str, ...]:
         """Outputs, the optional ones included."""
         return self.outputs + self.optional_outputs
+
+
+PACKAGE_ROOT = Path(__file__).resolve().parents[1]
+"""The scanfleet package folder; StageSpec.data paths are relative to it."""
 
 
 def code_module(name: str) -> ModuleType:
@@ -88,6 +102,7 @@ STAGES: tuple[StageSpec, ...] = (
                "segment_state_instances", "segment_keyframes", "segment_report", "surface_points"), ("segment",),
               ("scanfleet.stages.segment", "scanfleet.stages.proposals", "scanfleet.run.perception", "scanfleet.models.mobile_sam",
                "scanfleet.models.detector", "scanfleet.models.classifier", "scanfleet.models.label_map", "scanfleet.models.packages"),
+              data=("data/label_map.tsv", "data/scannet200_labels.tsv"),
               when="a scene's detector, or an image proposer (segment.proposer 'packaged' | 'clip'; 'auto' on replays)"),
     StageSpec("generate_tasks", ("update_tsdf.occupancy_cells", "<robots>", "plan_paths.tours (previous)",
                                  "generate_tasks.frontier_cells (previous)", "update_gaussians.occupied_voxels",

@@ -561,12 +561,13 @@ class PackagedProposer:
     def identity(self) -> str:
         import json
 
+        from scanfleet.hashing import sha256_file
         from scanfleet.models import packages
         from scanfleet.models.label_map import TABLE_PATH
 
         files = [f.identity() for f in (packages.MOBILE_SAM, packages.SSD_GRAPH, packages.EFFICIENTNET)]
         return json.dumps({"proposer": "packaged", "cfg": self.cfg.__dict__, "vocab": self.vocab.model_id, "files": files,
-                           "label_map": packages.file_sha256(TABLE_PATH)}, sort_keys=True, default=str)
+                           "label_map": sha256_file(TABLE_PATH)}, sort_keys=True, default=str)
 
     def labelled_masks(self, frame: Frame) -> list[LabelledMask]:
         """The frame's masks with their ScanNet200 label distributions (see the module docstring)."""

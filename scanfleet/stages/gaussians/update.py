@@ -140,13 +140,18 @@ def _optimizer(gmap: GaussianMap, cfg: GaussianUpdateConfig) -> torch.optim.Adam
     return torch.optim.Adam(groups, eps=1e-15, fused=gmap.means.dtype in (torch.float32, torch.float64))
 
 
+def update_steps(cfg: GaussianUpdateConfig, n_new_frames: int) -> int:
+    """Adam steps of one update: cfg.steps plus cfg.steps_per_new_frame per new frame (rounded)."""
+    return cfg.steps + int(round(cfg.steps_per_new_frame * n_new_frames))
+
+
 def update_gaussians(gmap: GaussianMap | None, new_frames, keyframes_pool=(), cfg: GaussianUpdateConfig = GaussianUpdateConfig()):
     """Seed, optimise and prune the map with new frames; returns (new map, training-log rows (dicts, LOG_COLUMNS)).
 
     new_frames / keyframes_pool: frames with rgb (H,W,3) uint8, depth (H,W) float32 metres (0 = invalid, NaN
     allowed with a warning), pose camera-to-world (4,4), K (3,3) (or a scanfleet Frame with intrinsics).
     Seeding: one Gaussian per seed_pixel_stride^2 block where the current render has alpha < seed_alpha_threshold
-    or a depth error > seed_depth_error. Optimisation: cfg.steps Adam steps of L1 colour (+ SSIM) + lambda_depth *
+    or a depth error > seed_depth_error. Optimisation: update_steps() Adam steps of L1 colour (+ SSIM) + lambda_depth *
     L1 depth, each on a new frame (share new_frame_share) or one of keyframe_sample older keyframes drawn from the
     pool. Then Gaussians below prune_opacity or above max_scale are removed.
     """
@@ -191,10 +196,11 @@ def update_gaussians(gmap: GaussianMap | None, new_frames, keyframes_pool=(), cf
     old_idx = rng.choice(len(pool), size=n_old, replace=False) if n_old else []
     old = [p for p in (prepare(pool[i], int(i)) for i in old_idx) if p is not None]
     opt = _optimizer(gmap, cfg)
-    densify_step = int(cfg.densify_at * cfg.steps) if cfg.densify_fraction > 0 else -1
+    n_steps = update_steps(cfg, len(new))
+    densify_step = int(cfg.densify_at * n_steps) if cfg.densify_fraction > 0 else -1
     stats = GradientStats(len(gmap)) if densify_step > 0 else None
     n_densified = 0
-    for step in range(cfg.steps):
+    for step in range(n_steps):
         if step == densify_step:
             t0 = time.perf_counter()
             gmap, n_densified = densify(gmap, stats.mean(), cfg, rng)

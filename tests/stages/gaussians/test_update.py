@@ -124,3 +124,11 @@ def test_densification_during_an_update_follows_the_loss(box_views):
     seeded = sum(r["n_added"] for r in rows if r["kind"] == "seed")
     assert row["step"] == 15 and row["n_added"] == int(0.1 * seeded) and row["n_gaussians"] == seeded + row["n_added"]
     assert _held_out_psnr(gmap, held_out, cfg) > 20.0
+
+
+def test_steps_grow_with_the_number_of_new_frames(box_views):
+    train, _ = box_views
+    cfg = GaussianUpdateConfig(steps=4, steps_per_new_frame=2.5, seed_pixel_stride=4)
+    for n_new in (1, 2):
+        _, rows = update_gaussians(None, train[:n_new], [], cfg)
+        assert sum(r["kind"] == "step" for r in rows) == 4 + round(2.5 * n_new)
