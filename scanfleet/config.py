@@ -773,22 +773,24 @@ class GaussianUpdateConfig:
     max_gaussians: int = 300_000
     """Cap on the map size; seeding beyond it keeps a random subset of the new seeds and warns."""
     steps: int = 40
-    """Adam steps per update_gaussians call; each step renders frames_per_step frames. With the compiled rasterizer
-    200 pay on the autonomous apartment run (23.4 dB held-out PSNR against 22.2, 23.9 with keyframe_sample=64) but
-    make the studio sweep's online curve unstable (a dip of 8 dB in its seventh iteration, which trains 200 steps on
-    a few new frames), so the default stays 40: `--set gaussians.steps=200 --set gaussians.keyframe_sample=64`."""
-    steps_per_new_frame: float = 0.0
-    """Extra Adam steps per new frame of the update, on top of `steps`: an update of 120 new frames (make run's
-    iterations) then trains each of them as often as one of 10 frames does, and one of a few frames does not overfit
-    them with a fixed large step count."""
+    """Adam steps of every update_gaussians call, whatever its number of new frames (plus steps_per_new_frame per new
+    frame); each step renders frames_per_step frames. A fixed 200 made the studio sweep's online curve unstable (a dip
+    of 8 dB in an iteration that trained 200 steps on a few new frames): the steps grow with the new frames instead."""
+    steps_per_new_frame: float = 2.0
+    """Extra Adam steps per new frame of the update, on top of `steps`: make run's updates of ~120 new frames train
+    280 steps (40 before, a third of a visit per frame), an update of a few frames stays near 40. Measured on make
+    run's 600 views replayed as a fixed capture (bench/RESULTS.md, 3DGS): 23.85 dB held-out PSNR with 40 steps,
+    24.90 with 2 per frame and keyframe_sample 64, 25.15 with seed_pixel_stride 2 besides."""
     frames_per_step: int = 1
     """Frames rendered (and their losses summed) per Adam step."""
-    keyframe_sample: int = 16
+    keyframe_sample: int = 64
     """Older keyframes drawn at random from the pool to train beside the new frames (fights forgetting; on the studio
     sweep 16 gave 23.2 dB held-out PSNR against 22.0 with 4; on the apartment sweep with 200 steps, 64 gave 26.7 dB
     after the second update against 26.0 with 16)."""
-    new_frame_share: float = 0.5
-    """Fraction of steps that train on a new frame; the rest train on the sampled older keyframes."""
+    new_frame_share: float = 0.35
+    """Fraction of steps that train on a new frame; the rest train on the sampled older keyframes. On the studio sweep
+    with the steps above, 0.5 lost 1.0 dB of held-out PSNR over its last two iterations (forgetting; 24.1 -> 23.1),
+    0.35 lost 0.5 and ended at 23.6."""
     lr_means: float = 5e-4
     """Adam learning rate of the means, metres. Kept low: with 2e-3 the means drifted off the surface (a fifth of them
     more than 5 cm from the true surface after 8 updates), so the ASH-guided prune cut holes (studio sweep 18.6 dB;
@@ -812,8 +814,9 @@ class GaussianUpdateConfig:
     """Seed new Gaussians where the current render's alpha is below this."""
     seed_depth_error: float = 0.1
     """Also seed where |rendered depth - measured depth| exceeds this many metres (and alpha is high)."""
-    seed_pixel_stride: int = 4
-    """Seed one Gaussian per stride x stride pixel block of the seed mask."""
+    seed_pixel_stride: int = 2
+    """Seed one Gaussian per stride x stride pixel block of the seed mask (2: a quarter-pixel-block finer map than 4,
+    about 230k Gaussians after make run against 90k, +0.25 dB held-out PSNR on the fixed capture)."""
     seed_scale_factor: float = 0.5
     """Initial scale = factor * stride * depth / focal (so neighbouring seeds overlap a little)."""
     seed_opacity: float = 0.7
@@ -1278,6 +1281,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         # a 64 x 40 frame needs no 512 px MobileSAM input: a quarter of the encoder's cost, box prompts only
         "segment.packaged.encoder_size": 256,
         "segment.packaged.grid_points": 0,
+        # the tests' smoke runs check the wiring, not the 3DGS quality: 40 steps per update, not 40 + 2 per new frame
+        "gaussians.steps_per_new_frame": 0.0,
     },
     "default": {},
     "paper": {

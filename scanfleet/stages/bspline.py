@@ -390,7 +390,7 @@ def _bspline_trajectory(start: np.ndarray, legs: list[Leg], model: RobotModel, c
                         profile = polyline_profile(pts, v, a_max, np.array([length]), stop_length=stop)
                     segments.append((profile, [flag]))
                     report.splines.append(rep)
-                    before += length
+                    before += float(profile.s[-1]) if len(profile.s) else length  # the spline's length, not the grid path's
     return sample_to_rest(start, segments, model, cfg), report
 
 

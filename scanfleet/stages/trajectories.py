@@ -333,7 +333,9 @@ def sample_motion(start: np.ndarray, segments: list[tuple[MotionProfile, list[tu
             arrived = False
             while not arrived:
                 if travelled >= cfg.l_exec - eps or t >= max_time or n_views >= cfg.max_views_per_robot:
-                    if travelled < cfg.l_exec - eps and prof.speeds is not None and tau < prof.duration - eps:
+                    # stopped while moving (by the view cap, or at L_exec where the profile's own stop lies further
+                    # on: a leg's spline is longer than its grid path): sample_to_rest brings the robot to rest in time
+                    if prof.speeds is not None and tau < prof.duration - eps:
                         speed = float(np.interp(tau, prof.times, prof.speeds))
                         cut = (index, tau) if speed > 1e-3 else None
                     stop = True
@@ -383,18 +385,23 @@ def sample_motion(start: np.ndarray, segments: list[tuple[MotionProfile, list[tu
 def sample_to_rest(start: np.ndarray, segments: list[tuple[MotionProfile, list[tuple[Leg, bool]]]], model: RobotModel,
                    cfg: PathConfig, tries: int = 4) -> SampledTrajectory:
     """sample_motion, with a robot that the view cap (max_views_per_robot) would stop while moving brought to rest
-    in time instead: its profile is retimed to stop where it would be half a braking time before the cut, and the
-    segments after it dropped, until the motion ends at rest (at most `tries` times; then the last cut stands)."""
+    in time instead: its profile is retimed to stop where it would be a braking time before the cut (doubled on each
+    of `tries` tries: braking itself takes views), and if it still is cut, it stops where its profile last was at rest
+    before the cut (a cusp or a task it waited at), or at the end of the segment before."""
     segments = list(segments)
     traj = sample_motion(start, segments, model, cfg)
-    for _ in range(tries):
+    for attempt in range(tries + 1):
         if traj.cut is None:
             break
         index, tau = traj.cut
         prof, events = segments[index]
-        v_max, a_max = prof.limits
-        back = 0.5 * v_max / a_max if a_max > 0 else 0.0
-        stop_s = prof.length_at(max(tau - back, 0.0))
+        if attempt < tries:
+            v_max, a_max = prof.limits
+            back = (0.5 * v_max / a_max if a_max > 0 else 0.0) * 2 ** attempt
+            stop_s = prof.length_at(max(tau - back, 0.0))
+        else:  # a stop earlier along the profile that cannot be cut while moving: where it last stood still
+            at_rest = np.flatnonzero((prof.times < tau) & (prof.speeds < 1e-3)) if prof.speeds is not None else []
+            stop_s = float(prof.s[at_rest[-1]]) if len(at_rest) else 0.0
         if stop_s <= 1e-6:
             segments = segments[:index]
         else:

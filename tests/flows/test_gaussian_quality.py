@@ -32,6 +32,6 @@ def test_studio_sweep_psnr_rises_and_reaches_22_db(tmp_path):
     assert curve[-1] >= 22.0 and curve[0] < curve[-1] - 5.0, curve
     # rising as frames arrive: each iteration's PSNR is within 1 dB of the best one before it (online training
     # wobbles a little), and the second half of the capture is better on average than the first
-    assert all(c >= max(curve[:i]) - 1.0 for i, c in enumerate(curve) if i), curve
+    assert all(c >= max(curve[:i]) - 1.0 for i, c in enumerate(curve) if i), " ".join(f"{c:.2f}" for c in curve)
     half = len(curve) // 2
     assert np.mean(curve[half:]) > np.mean(curve[:half]), curve
