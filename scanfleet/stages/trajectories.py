@@ -52,7 +52,7 @@ class SampledTrajectory:
     is_view: np.ndarray
     length_m: float
     tasks_reached: list[int]
-    cut: tuple[int, float] | None = None  # (segment, profile time s) where the view cap stopped a moving robot
+    cut: tuple[int, float] | None = None  # (segment, profile time s) where the view cap or L_exec stopped a moving robot
 
 
 @dataclass
@@ -384,8 +384,8 @@ def sample_motion(start: np.ndarray, segments: list[tuple[MotionProfile, list[tu
 
 def sample_to_rest(start: np.ndarray, segments: list[tuple[MotionProfile, list[tuple[Leg, bool]]]], model: RobotModel,
                    cfg: PathConfig, tries: int = 4) -> SampledTrajectory:
-    """sample_motion, with a robot that the view cap (max_views_per_robot) would stop while moving brought to rest
-    in time instead: its profile is retimed to stop where it would be a braking time before the cut (doubled on each
+    """sample_motion, with a robot that the view cap (max_views_per_robot) or L_exec would stop while moving brought
+    to rest in time instead: its profile is retimed to stop where it would be a braking time before the cut (doubled on each
     of `tries` tries: braking itself takes views), and if it still is cut, it stops where its profile last was at rest
     before the cut (a cusp or a task it waited at), or at the end of the segment before."""
     segments = list(segments)

@@ -324,3 +324,20 @@ def test_cusp_samples_flags_where_a_path_turns_back():
     xy = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [2.0, 0.0], [1.0, 0.1], [1.0, 1.0], [1.5, 2.0]])
     assert cusp_samples(xy).tolist() == [False, False, False, True, False, False, False]
     assert not cusp_samples(np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.5], [3.0, 1.5]])).any()
+
+
+def test_a_robot_that_reaches_l_exec_while_moving_is_brought_to_rest():
+    """A profile whose own stop lies beyond L_exec (a per-leg spline longer than the grid path the stop was measured
+    on) used to end the iteration at speed: 0.2 m/s to 0 in one row, 4 m/s^2, in make run's apartment run."""
+    from scanfleet.stages.trajectories import polyline_profile, sample_to_rest
+
+    start = np.array([0.0, 0.0, 1.0, 0.0, 0.0])
+    target = np.array([8.0, 0.0, 1.0, 0.0, 0.0])
+    leg = Leg(np.stack([start[:2], target[:2]]), target, 7)
+    cfg = PathConfig(l_exec=3.0, max_views_per_robot=200)
+    profile = polyline_profile(np.stack([start[:2], target[:2]]), MODEL.v_max, MODEL.a_max, np.array([8.0]), stop_length=5.0)  # stop past L_exec
+    traj = sample_to_rest(start, [(profile, [(leg, True)])], MODEL, cfg)
+    speed, acc = executed_kinematics(traj)
+    assert 2.0 < traj.length_m <= 3.0 + 1e-6
+    assert speed[-1] < 0.06 and acc.max() <= MODEL.a_max * 1.05, (speed[-1], acc.max())
+    assert 7 not in traj.tasks_reached
