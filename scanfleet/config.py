@@ -977,9 +977,17 @@ class ModeConfig:
     """When both kinds of task exist and there are at least two robots, each mode gets at least this many robots
     (0: the rounded share alone decides, as in the paper; 1 keeps a robot on a minority kind)."""
 
+    split: str = "component"
+    """Where the global share is taken: 'component' (per part of the known free space the robots can drive through:
+    each part's robots split by the tasks they reach) or 'global' (one split of the whole fleet, the paper's reading
+    for one connected space). With 'global', robots in separate parts early on took the reconstruction mode where
+    few reconstruction tasks lay while most lay with explorers: 24 of 30 reconstruction tasks went unassigned in
+    make run's second iteration."""
+
     def validate(self) -> None:
         _require(self.d_local > 0, "modes.d_local must be positive")
         _require(self.min_robots_per_mode in (0, 1), "modes.min_robots_per_mode must be 0 or 1")
+        _require(self.split in ("component", "global"), f"modes.split must be 'component' or 'global', not {self.split!r}")
 
 
 @dataclass(frozen=True)

@@ -19,6 +19,10 @@ reconstruct objects only others can get to). A robot that reaches tasks of one k
 (a reconstruction-mode robot with no reachable reconstruction task would stand still); the robots that
 reach both kinds fill the rest of the global split by rank. A robot that reaches no task at all is left
 out of the split and ranked last, in exploration mode (it has nothing to do until the map around it opens up).
+
+Parts of the free space (`ModeConfig.split` = 'component', the default): robots that reach different task sets
+(early on, unknown space often parts them) are split part by part, each part's robots by the tasks they reach,
+so that reconstruction robots stand where reconstruction tasks are; 'global' takes one split over the whole fleet.
 """
 
 from __future__ import annotations
@@ -74,7 +78,9 @@ def assign_modes(exploration_tasks: pa.Table | None, reconstruction_tasks: pa.Ta
                  reconstruction_reachable: np.ndarray | None = None) -> ModeOutput:
     """Modes of robots at robot_states (R, 5) from exploration and reconstruction task tables (x, y in m); (modes, timings).
 
-    The optional reachability masks (N_exp, R) and (N_rec, R) restrict the counts to reachable tasks.
+    The optional reachability masks (N_exp, R) and (N_rec, R) restrict the counts to reachable tasks; with
+    cfg.split 'component' the robots that reach the same tasks (one part of the free space) are split among
+    themselves, by the tasks they reach (ranks are then within the part).
     """
     t0 = time.perf_counter()
     states = np.asarray(robot_states, float)
@@ -82,6 +88,21 @@ def assign_modes(exploration_tasks: pa.Table | None, reconstruction_tasks: pa.Ta
         raise InputError("assign_modes needs at least one robot; got zero robot states")
     states = states.reshape(-1, states.shape[-1])
     n_robots = len(states)
+    groups = _robot_groups(exploration_reachable, reconstruction_reachable, _rows(exploration_tasks),
+                           _rows(reconstruction_tasks), n_robots) if cfg.split == "component" else []
+    if len(groups) > 1:
+        parts = []
+        for robots in groups:
+            exp_sel = _reached_by(exploration_reachable, _rows(exploration_tasks), n_robots, robots)
+            rec_sel = _reached_by(reconstruction_reachable, _rows(reconstruction_tasks), n_robots, robots)
+            if not exp_sel.any() and not rec_sel.any():
+                parts.append((robots, None))  # reaches no task: explores, idle, ranked last
+                continue
+            part = assign_modes(_take(exploration_tasks, exp_sel), _take(reconstruction_tasks, rec_sel), states[robots],
+                                cfg, _sub(exploration_reachable, exp_sel, robots, n_robots),
+                                _sub(reconstruction_reachable, rec_sel, robots, n_robots))
+            parts.append((robots, part))
+        return _merge_parts(parts, n_robots, time.perf_counter() - t0)
     exp_xy, rec_xy = _xy(exploration_tasks), _xy(reconstruction_tasks)
     d_exp = np.linalg.norm(states[:, None, :2] - exp_xy[None], axis=2) if len(exp_xy) else np.zeros((n_robots, 0))
     d_rec = np.linalg.norm(states[:, None, :2] - rec_xy[None], axis=2) if len(rec_xy) else np.zeros((n_robots, 0))
@@ -133,6 +154,68 @@ def assign_modes(exploration_tasks: pa.Table | None, reconstruction_tasks: pa.Ta
               n_explore, n_robots, modes.tolist())
     return ModeOutput(table, {"modes_s": time.perf_counter() - t0, "n_exploring": float(n_explore),
                               "n_idle": float((~active).sum())})
+
+
+def _rows(table: pa.Table | None) -> int:
+    return 0 if table is None else table.num_rows
+
+
+def _robot_groups(exp_reach, rec_reach, n_exp: int, n_rec: int, n_robots: int) -> list[np.ndarray]:
+    """Robots grouped by the set of tasks they reach (one group per part of the free space); [] without masks."""
+    masks = [np.asarray(m, bool).reshape(n, n_robots) for m, n in ((exp_reach, n_exp), (rec_reach, n_rec)) if m is not None and n]
+    if not masks:
+        return []
+    signature = np.concatenate(masks, axis=0).T  # (R, N): what each robot reaches
+    _, group = np.unique(signature, axis=0, return_inverse=True)
+    group = group.reshape(-1)
+    return [np.flatnonzero(group == g) for g in sorted(set(group.tolist()), key=lambda g: int(np.flatnonzero(group == g)[0]))]
+
+
+def _reached_by(mask, n: int, n_robots: int, robots: np.ndarray) -> np.ndarray:
+    """(n,) bool: tasks some robot of `robots` reaches (all tasks without a mask)."""
+    if mask is None or not n:
+        return np.ones(n, bool)
+    return np.asarray(mask, bool).reshape(n, n_robots)[:, robots].any(axis=1)
+
+
+def _take(table: pa.Table | None, keep: np.ndarray) -> pa.Table | None:
+    return None if table is None else table.filter(pa.array(keep))
+
+
+def _sub(mask, keep: np.ndarray, robots: np.ndarray, n_robots: int):
+    if mask is None or not len(keep):
+        return None
+    return np.asarray(mask, bool).reshape(len(keep), n_robots)[np.ix_(keep, robots)]
+
+
+def _merge_parts(parts: list[tuple[np.ndarray, ModeOutput | None]], n_robots: int, seconds: float) -> ModeOutput:
+    """One modes table (robots in index order) from the per-part outputs (None: a part that reaches no task).
+    Ranks run part after part (parts in the order of their first robot), the robots that reach nothing last."""
+    columns = {name: [0] * n_robots for name in MODES.names}
+    columns["mode"] = [EXPLORATION] * n_robots
+    columns["robot"] = list(range(n_robots))
+    n_exploring = n_idle = 0.0
+    offset = 0
+    for robots, part in parts:
+        if part is None:
+            continue
+        rows = part.modes.to_pydict()
+        for k, r in enumerate(robots.tolist()):
+            for name in ("mode", "n_exp_local", "n_rec_local", "score"):
+                columns[name][r] = rows[name][k]
+            columns["rank"][r] = offset + rows["rank"][k]
+        offset += len(robots)
+        n_exploring += part.timings.get("n_exploring", 0.0)
+        n_idle += part.timings.get("n_idle", 0.0)
+    for robots, part in parts:
+        if part is None:
+            for r in robots.tolist():
+                columns["rank"][r] = offset
+                offset += 1
+            n_exploring += len(robots)
+            n_idle += len(robots)
+    table = pa.Table.from_pydict(columns, schema=MODES)
+    return ModeOutput(table, {"modes_s": seconds, "n_exploring": n_exploring, "n_idle": n_idle})
 
 
 def split_tasks(tasks: pa.Table) -> tuple[pa.Table, pa.Table]:

@@ -147,5 +147,37 @@ def test_the_robot_that_reaches_both_kinds_reconstructs_when_the_other_can_only_
     exp = tasks_at([[1, 0], [2, 0], [3, 0], [4, 0], [19, 0]], "exploration")
     rec = tasks_at([[0, 1], [1, 1], [2, 1]], "reconstruction", 1_000_000)
     exp_reach = np.array([[True, False]] * 4 + [[False, True]])
-    m = assign_modes(exp, rec, robots, ModeConfig(), exp_reach, np.array([[True, False]] * 3)).modes
+    m = assign_modes(exp, rec, robots, ModeConfig(split="global"), exp_reach, np.array([[True, False]] * 3)).modes
     assert m["mode"].to_pylist() == ["reconstruction", "exploration"]
+    # split part by part (the default), robot 0's own part has 4 exploration : 3 reconstruction tasks: it explores
+    m = assign_modes(exp, rec, robots, ModeConfig(), exp_reach, np.array([[True, False]] * 3)).modes
+    assert m["mode"].to_pylist() == ["exploration", "exploration"]
+
+
+def test_each_part_of_the_free_space_splits_its_own_robots():
+    """make run's second iteration: robots 0 and 2 share a part with 25 exploration and 16 reconstruction tasks,
+    robot 1 has 19 : 8 in its own, robot 3 12 : 6. The global split (56 : 30 over 4 robots, one reconstructs) put the
+    reconstruction robot where the fewest reconstruction tasks were (robot 3: 6 of 30 assigned); per part, one
+    of the pair 0 / 2 reconstructs and 16 are."""
+    robots = robots_at([[0, 0], [30, 0], [1, 0], [60, 0]])
+    part_of_robot = np.array([0, 1, 0, 2])
+
+    def tasks_in(counts, kind, first_id):
+        xy = np.concatenate([np.c_[np.full(n, 30.0 * [0, 1, 2][p] + 0.5), np.linspace(-2, 2, n)] for p, n in enumerate(counts)])
+        part = np.concatenate([np.full(n, p) for p, n in enumerate(counts)])
+        return tasks_at(xy, kind, first_id), part[:, None] == np.array([0, 1, 2])[part_of_robot][None, :]
+
+    exp, exp_reach = tasks_in([25, 19, 12], "exploration", 0)
+    rec, rec_reach = tasks_in([16, 8, 6], "reconstruction", 1_000_000)
+    glob = assign_modes(exp, rec, robots, ModeConfig(split="global"), exp_reach, rec_reach).modes["mode"].to_pylist()
+    assert glob.count("reconstruction") == 1
+    m = assign_modes(exp, rec, robots, ModeConfig(), exp_reach, rec_reach)
+    modes = m.modes["mode"].to_pylist()
+    assert modes.count("reconstruction") == 1 and modes.index("reconstruction") in (0, 2)
+    assert sorted(m.modes["rank"].to_pylist()) == [0, 1, 2, 3] and m.timings["n_exploring"] == 3
+    # a robot boxed in alone is ranked last and idle
+    five = np.concatenate([robots, robots_at([[90, 0]])])
+    m5 = assign_modes(exp, rec, five, ModeConfig(), np.c_[exp_reach, np.zeros(len(exp_reach), bool)],
+                      np.c_[rec_reach, np.zeros(len(rec_reach), bool)])
+    assert m5.modes["rank"].to_pylist()[4] == 4 and m5.timings["n_idle"] == 1
+    assert m5.modes["mode"].to_pylist()[:4] == modes
