@@ -36,8 +36,9 @@ from scanfleet.errors import ConfigError
 
 BASELINES = ("ACAMS", "MS3DSR")
 """The re-implemented planners of the paper's Table II (not ablation variants)."""
-CONTROLS = ("V6-CONTROL",)
-"""Controls: a variant with one ingredient cut from the observations (not one of the paper's ablations)."""
+CONTROLS = ("V6-CONTROL", "V6-GLOBAL")
+"""Controls: V6 with one ingredient cut from the observations, or one departure from the paper undone (not one of the
+paper's ablations)."""
 
 
 @dataclass(frozen=True)
@@ -55,7 +56,7 @@ class Variant:
 # What every ablation variant shares; each variant below states only what it changes.
 _FRONTIER_SWARM = {"tasks.source": "frontiers", "tasks.use_pitch": True, "recon_tasks.source": "none", "modes.enabled": False,
                    "cluster.method": "plain", "improved_kmeans.capacity_model": "improved",
-                   "paths.trajectory_backend": "bspline", "segment.objectness_control": "observed"}
+                   "paths.trajectory_backend": "bspline", "segment.objectness_control": "observed", "modes.split": "component"}
 
 VARIANTS: dict[str, Variant] = {
     "V1": Variant("V1", "FUEL swarm: exploration tasks only, camera pitch fixed at 0, all tasks in one pool, plain K-means",
@@ -80,6 +81,10 @@ VARIANTS: dict[str, Variant] = {
                           "shuffled among the instances, so O_rec keeps its size but not its meaning)",
                           {**_FRONTIER_SWARM, "recon_tasks.source": "semantic", "modes.enabled": True,
                            "cluster.method": "improved_kmeans", "segment.objectness_control": "shuffled"}),
+    "V6-GLOBAL": Variant("V6-GLOBAL", "departure check: V6 with one fleet-wide mode split (modes.split 'global', the paper's "
+                         "reading for one connected space) instead of one split per part of the free space",
+                         {**_FRONTIER_SWARM, "recon_tasks.source": "semantic", "modes.enabled": True,
+                          "cluster.method": "improved_kmeans", "modes.split": "global"}),
 }
 
 DEFAULT_VARIANT = "V6"
