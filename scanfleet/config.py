@@ -780,7 +780,7 @@ class GaussianUpdateConfig:
     """Extra Adam steps per new frame of the update, on top of `steps`: make run's updates of ~120 new frames train
     280 steps (40 before, a third of a visit per frame), an update of a few frames stays near 40. Measured on make
     run's 600 views replayed as a fixed capture (bench/RESULTS.md, 3DGS): 23.85 dB held-out PSNR with 40 steps,
-    24.90 with 2 per frame and keyframe_sample 64, 25.15 with seed_pixel_stride 2 besides."""
+    24.90 with 2 per frame and keyframe_sample 64 (25.15 with seed_pixel_stride 2 besides)."""
     frames_per_step: int = 1
     """Frames rendered (and their losses summed) per Adam step."""
     keyframe_sample: int = 64
@@ -814,9 +814,10 @@ class GaussianUpdateConfig:
     """Seed new Gaussians where the current render's alpha is below this."""
     seed_depth_error: float = 0.1
     """Also seed where |rendered depth - measured depth| exceeds this many metres (and alpha is high)."""
-    seed_pixel_stride: int = 2
-    """Seed one Gaussian per stride x stride pixel block of the seed mask (2: a quarter-pixel-block finer map than 4,
-    about 230k Gaussians after make run against 90k, +0.25 dB held-out PSNR on the fixed capture)."""
+    seed_pixel_stride: int = 4
+    """Seed one Gaussian per stride x stride pixel block of the seed mask. 2 gave +0.25 dB held-out PSNR on make run's
+    views replayed (25.15 against 24.90) for 2.5x the Gaussians (220k against 86k) and steps about twice as slow, and
+    V1's wider coverage reached the max_gaussians cap within three iterations: 4 stays the default."""
     seed_scale_factor: float = 0.5
     """Initial scale = factor * stride * depth / focal (so neighbouring seeds overlap a little)."""
     seed_opacity: float = 0.7
