@@ -1112,6 +1112,11 @@ class Ms3dsrConfig:
     """The MS3DSR baseline (Hardouin et al. 2023, re-implemented; `scanfleet.stages.ms3dsr`): viewpoints from
     surface elements at the frontier of the reconstructed surface, TSP-greedy multi-agent next-best-view allocation."""
 
+    surface: str = "tsdf"
+    """Where the surface frontier comes from: 'tsdf' (the TSDF mesh's vertices and normals, as Hardouin et al.) or
+    'occupancy' (occupied 0.1 m cells beside frontier cells, the earlier stand-in)."""
+    surface_sample: float = 0.05
+    """With surface 'tsdf': the TSDF vertices are averaged per voxel of this size (m) before grouping."""
     element_size: float = 0.5
     """Surface-frontier cells are grouped into surface elements on a lattice of this edge (m), per normal sector."""
     normal_sectors: int = 8
@@ -1149,6 +1154,8 @@ class Ms3dsrConfig:
     """Task ids are task_id_base + k (above the reconstruction tasks' base, so no frontier cluster is marked visited)."""
 
     def validate(self) -> None:
+        _require(self.surface in ("tsdf", "occupancy"), f"ms3dsr.surface must be 'tsdf' or 'occupancy', not {self.surface!r}")
+        _require(self.surface_sample > 0, "ms3dsr.surface_sample must be positive")
         _require(self.element_size > 0, "ms3dsr.element_size must be positive")
         _require(1 <= self.normal_sectors <= 64, "ms3dsr.normal_sectors must be in [1, 64]")
         _require(self.min_element_cells >= 1, "ms3dsr.min_element_cells must be at least 1")

@@ -104,7 +104,7 @@ STAGES: tuple[StageSpec, ...] = (
                "scanfleet.models.detector", "scanfleet.models.classifier", "scanfleet.models.label_map", "scanfleet.models.packages"),
               data=("data/label_map.tsv", "data/scannet200_labels.tsv"),
               when="a scene's detector, or an image proposer (segment.proposer 'packaged' | 'clip'; 'auto' on replays)"),
-    StageSpec("generate_tasks", ("update_tsdf.occupancy_cells", "<robots>", "plan_paths.tours (previous)",
+    StageSpec("generate_tasks", ("update_tsdf.occupancy_cells", "update_tsdf.tsdf_voxels (MS3DSR's surface)", "<robots>", "plan_paths.tours (previous)",
                                  "generate_tasks.frontier_cells (previous)", "update_gaussians.occupied_voxels",
                                  "segment.segment_instances", "segment.surface_points"),
               ("frontiers", "tasks", "frontier_cells", "frontier_clusters", "planning_times"),

@@ -97,12 +97,30 @@ def planning_esdf(config: RunConfig, floor_z: float, grid: OccupancyGrid, states
     return compute_esdf(grid, config.planning(floor_z).esdf, config.robot, np.asarray(states, float).reshape(-1, 5)[:, :2])
 
 
+def tsdf_surface(tsdf) -> tuple[np.ndarray, np.ndarray]:
+    """The TSDF mesh's vertices (V, 3) m and unit vertex normals (V, 3) (MS3DSR's surface)."""
+    mesh = tsdf.extract_mesh()
+    if not len(mesh.vertices):
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    if not mesh.has_vertex_normals():
+        mesh.compute_vertex_normals()
+    return np.asarray(mesh.vertices, float), np.asarray(mesh.vertex_normals, float)
+
+
+def uses_tsdf_surface(config: RunConfig) -> bool:
+    """MS3DSR with its surface frontier from the TSDF (generate_tasks then reads the TSDF too)."""
+    return config.tasks.source == "surface_elements" and config.ms3dsr.surface == "tsdf"
+
+
 def exploration_tasks(config: RunConfig, floor_z: float, grid: OccupancyGrid, frontier_state, esdf: Esdf,
-                      element_visits: dict[int, int] | None = None) -> tuple[pa.Table, dict[str, pa.Table]]:
-    """The exploration tasks of `tasks.source` and the extra tables it keeps (MS3DSR: surface elements and their visits)."""
+                      element_visits: dict[int, int] | None = None,
+                      surface: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[pa.Table, dict[str, pa.Table]]:
+    """The exploration tasks of `tasks.source` and the extra tables it keeps (MS3DSR: surface elements and their
+    visits; `surface`: the TSDF's vertices and normals, see tsdf_surface)."""
     if config.tasks.source == "surface_elements":  # MS3DSR: its viewpoints replace the frontier tasks
         visits = dict(element_visits or {})
-        out = surface_element_tasks(grid, esdf, config.ms3dsr, config.frontiers, floor_z, config.robot, config.sensor, visits)
+        out = surface_element_tasks(grid, esdf, config.ms3dsr, config.frontiers, floor_z, config.robot, config.sensor, visits,
+                                    surface)
         return out.tasks, {"surface_elements": out.elements, "surface_element_visits": visits_table(visits)}
     return generate_tasks(grid, frontier_state, esdf, config.planning(floor_z).tasks, config.robot, config.sensor).tasks, {}
 
@@ -202,10 +220,12 @@ class IterationPlan(NamedTuple):
 
 
 def plan_iteration(config: RunConfig, grid: OccupancyGrid, frontier_state, states: np.ndarray, floor_z: float | None = None,
-                   surface: SurfaceInputs | None = None, start_time_s=0.0) -> IterationPlan:
+                   surface: SurfaceInputs | None = None, start_time_s=0.0,
+                   tsdf_vertices: tuple[np.ndarray, np.ndarray] | None = None) -> IterationPlan:
     """ESDF, frontiers, exploration and reconstruction tasks, modes, assignment and paths of robots (R, 5), as `config` says.
 
-    `floor_z` defaults to esdf.floor_z; `surface` feeds the reconstruction tasks (None: exploration only). T_task covers
+    `floor_z` defaults to esdf.floor_z; `surface` feeds the reconstruction tasks (None: exploration only);
+    `tsdf_vertices` (see tsdf_surface) is MS3DSR's surface (None: it falls back to the occupancy cells). T_task covers
     the ESDF, frontiers, exploration viewpoints and reconstruction tasks; T_colla the reachability, modes and
     assignment; T_sr each robot's tour and trajectory (the shared grid graph is `paths_shared_s`). The visits of the
     exploration tasks reached are recorded in the frontier state (so frontiers no view clears stop drawing robots).
@@ -217,7 +237,7 @@ def plan_iteration(config: RunConfig, grid: OccupancyGrid, frontier_state, state
     t1 = time.perf_counter()
     frontier_state = update_frontiers(grid, frontier_state, config.planning(floor_z).frontiers, floor_z=floor_z)
     t2 = time.perf_counter()
-    exploration, _ = exploration_tasks(config, floor_z, grid, frontier_state, esdf)
+    exploration, _ = exploration_tasks(config, floor_z, grid, frontier_state, esdf, surface=tsdf_vertices)
     t3 = time.perf_counter()
     has_instances = surface is not None and surface.point_instance is not None
     source = reconstruction_source(config, surface is not None and surface.U is not None, has_instances)
@@ -319,6 +339,8 @@ def generate_tasks_stage(ctx: RunContext, iteration: int, fused: StageOutputs, m
               "instances": segmented.hashes["segment_instances"] if source in ("semantic", "incompleteness") else ""}
     if source == "incompleteness":
         inputs["surface"] = segmented.hashes["surface_points"]
+    if uses_tsdf_surface(ctx.config):
+        inputs["tsdf"] = fused.hashes["tsdf_voxels"]
 
     def compute():
         cfg = ctx.config
@@ -334,7 +356,9 @@ def generate_tasks_stage(ctx: RunContext, iteration: int, fused: StageOutputs, m
                                              floor_z=ctx.floor_z)
         t2 = time.perf_counter()
         visits = _element_visits(ctx, iteration, previous_key, previous_tours) if cfg.tasks.source == "surface_elements" else None
-        exploration, extra = exploration_tasks(cfg, ctx.floor_z, maps.occupancy, planner.frontiers, planner.esdf, visits)
+        surface = tsdf_surface(maps.tsdf) if uses_tsdf_surface(cfg) else None
+        exploration, extra = exploration_tasks(cfg, ctx.floor_z, maps.occupancy, planner.frontiers, planner.esdf, visits,
+                                               surface)
         # the frontier update is not part of MS3DSR (its artifacts are kept for the loop)
         not_method = t2 - t1 if cfg.tasks.source == "surface_elements" else 0.0
         t3 = time.perf_counter()

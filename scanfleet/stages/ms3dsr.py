@@ -18,11 +18,14 @@ Taken from the paper:
 
 Our simplifications:
 
-- the surface comes from the occupancy grid instead of MS3DSR's TSDF: a surface-frontier cell is an occupied cell
-  within one cell (26-neighbourhood) of a 3D frontier cell (known free with an unknown face neighbour), its
-  normal the mean direction to its free 26-neighbours (toward the side it was seen from); elements are the
-  cells of one `ms3dsr.element_size` lattice cell and one of `ms3dsr.normal_sectors` sectors of the horizontal
-  normal, so an element keeps its id (`element_id`) while the grid is the same;
+- the surface, as in MS3DSR, is the TSDF's (`ms3dsr.surface = "tsdf"`, the default): the vertices of its
+  marching-cubes mesh with their normals, averaged per `ms3dsr.surface_sample` voxel and turned toward the known
+  free side; a surface-frontier point is one whose occupancy cell lies within one cell (26-neighbourhood) of a 3D
+  frontier cell (known free with an unknown face neighbour): the reconstructed surface where it meets the
+  unexplored. `ms3dsr.surface = "occupancy"` keeps the earlier stand-in: occupied 0.1 m cells next to a frontier
+  cell, normals the mean direction to their free 26-neighbours. Elements are the points of one
+  `ms3dsr.element_size` lattice cell and one of `ms3dsr.normal_sectors` sectors of the horizontal normal, so an
+  element keeps its id (`element_id`) while the surface there is the same;
 - ground robots: the camera stays at its height, so the viewpoint lies on the horizontal part of the normal
   (distances `ms3dsr.view_distances`, and the normal turned by `ms3dsr.view_angle_offsets_deg` when the point on
   it is not in reachable free space; the candidate seeing most wins), pitched toward the element within the
@@ -99,12 +102,63 @@ def surface_frontier_cells(grid: OccupancyGrid, k_range: tuple[int, int] | None 
     return cells, normals
 
 
+def tsdf_surface_frontier(grid: OccupancyGrid, vertices: np.ndarray, normals: np.ndarray, sample: float,
+                          k_range: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Surface-frontier points of the TSDF surface: its vertices (V, 3) m with unit normals (V, 3), averaged per
+    `sample`-metre voxel, kept where their occupancy cell lies within one cell of a 3D frontier cell (in the z-layer
+    range); normals turned toward the known free side. Returns points (M, 3) and unit normals (M, 3)."""
+    vertices, normals = np.asarray(vertices, float).reshape(-1, 3), np.asarray(normals, float).reshape(-1, 3)
+    if not len(vertices):
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    shape = np.array(grid.shape)
+    frontier = frontier_flags(grid, np.zeros(3, np.int64), shape - 1, 6)
+    near_frontier = ndimage.binary_dilation(frontier, structure=np.ones((3, 3, 3), bool))
+    if k_range is not None:
+        near_frontier[:, :, :max(k_range[0], 0)] = False
+        near_frontier[:, :, k_range[1] + 1:] = False
+    cells = grid.world_to_cell(vertices)
+    inside = grid.inside(cells)
+    keep = np.zeros(len(vertices), bool)
+    keep[inside] = near_frontier[cells[inside, 0], cells[inside, 1], cells[inside, 2]]
+    if not keep.any():
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    v, n = vertices[keep], normals[keep]
+    _, inverse, counts = np.unique(np.floor(v / sample).astype(np.int64), axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    points = np.stack([np.bincount(inverse, weights=v[:, i]) for i in range(3)], axis=1) / counts[:, None]
+    mean_n = np.stack([np.bincount(inverse, weights=n[:, i]) for i in range(3)], axis=1)
+    length = np.linalg.norm(mean_n, axis=1)
+    ok = length > 1e-9
+    points, mean_n = points[ok], mean_n[ok] / length[ok, None]
+    # the marching-cubes normals' sign is not guaranteed: point them at the side the grid knows as free (the share
+    # of known free cells in a 3 x 3 x 3 window 1.5 cells out on either side; ties keep the sign)
+    free = (grid.observed & ~(grid.log_odds > grid.cfg.occupied_threshold)).astype(np.float32)
+    free_share = ndimage.uniform_filter(free, size=3, mode="constant")
+
+    def share_at(p):
+        c = grid.world_to_cell(p)
+        out = np.zeros(len(c))
+        i = grid.inside(c)
+        out[i] = free_share[c[i, 0], c[i, 1], c[i, 2]]
+        return out
+
+    step = 1.5 * grid.resolution
+    flip = share_at(points - step * mean_n) > share_at(points + step * mean_n)
+    mean_n[flip] *= -1.0
+    return points, mean_n
+
+
 def surface_elements(grid: OccupancyGrid, cfg: Ms3dsrConfig, k_range: tuple[int, int] | None = None,
-                     visits: dict[int, int] | None = None) -> SurfaceElements:
-    """Group the surface-frontier cells into elements (see the module docs); elements visited max_visits times are
-    dropped, and at most max_elements are kept, the largest first (ties: the lower id)."""
-    cells, normals = surface_frontier_cells(grid, k_range)
-    points = grid.cell_centers(cells)
+                     visits: dict[int, int] | None = None,
+                     surface: tuple[np.ndarray, np.ndarray] | None = None) -> SurfaceElements:
+    """Group the surface-frontier points into elements (see the module docs); elements visited max_visits times are
+    dropped, and at most max_elements are kept, the largest first (ties: the lower id). `surface`: the TSDF's
+    surface-frontier points and normals (tsdf_surface_frontier); None takes the occupancy grid's cells."""
+    if surface is None:
+        cells, normals = surface_frontier_cells(grid, k_range)
+        points = grid.cell_centers(cells)
+    else:
+        points, normals = surface
     horizontal = np.linalg.norm(normals[:, :2], axis=1)
     tilt = np.arctan2(np.abs(normals[:, 2]), horizontal)
     keep = (horizontal > 1e-9) & (tilt <= math.radians(cfg.max_normal_tilt_deg))
@@ -162,16 +216,23 @@ def element_candidates(elements: SurfaceElements, esdf: Esdf, grid: OccupancyGri
 
 
 def surface_element_tasks(grid: OccupancyGrid, esdf: Esdf, cfg: Ms3dsrConfig, frontier_cfg: FrontierConfig, floor_z: float,
-                          robot_cfg: RobotConfig, sensor: SensorConfig, visits: dict[int, int] | None = None) -> Ms3dsrTasks:
-    """MS3DSR's tasks: one viewpoint per surface element, the candidate seeing most surface-frontier cells near it.
+                          robot_cfg: RobotConfig, sensor: SensorConfig, visits: dict[int, int] | None = None,
+                          tsdf_surface: tuple[np.ndarray, np.ndarray] | None = None) -> Ms3dsrTasks:
+    """MS3DSR's tasks: one viewpoint per surface element, the candidate seeing most surface-frontier points near it.
 
     Tasks have kind 'exploration', ids ms3dsr.task_id_base + k, frontier_cluster = the element id, gain and n_cells
-    the number of surface-frontier cells seen (within gain_radius of the element); `visits` maps element ids to the
-    times their viewpoint was reached.
+    the number of surface-frontier points seen (within gain_radius of the element); `visits` maps element ids to the
+    times their viewpoint was reached. `tsdf_surface`: the TSDF mesh's vertices (V, 3) and vertex normals (V, 3),
+    used when ms3dsr.surface is 'tsdf' (else, or when None, the occupancy grid's occupied cells).
     """
     t0 = time.perf_counter()
     k_range = frontier_band(grid, frontier_cfg, floor_z)
-    elements = surface_elements(grid, cfg, k_range, visits)
+    surface = None
+    if cfg.surface == "tsdf" and tsdf_surface is None:
+        log.info("MS3DSR: no TSDF surface given; the surface frontier comes from the occupancy grid")
+    if cfg.surface == "tsdf" and tsdf_surface is not None:
+        surface = tsdf_surface_frontier(grid, tsdf_surface[0], tsdf_surface[1], cfg.surface_sample, k_range)
+    elements = surface_elements(grid, cfg, k_range, visits, surface)
     t1 = time.perf_counter()
     candidates = element_candidates(elements, esdf, grid, cfg, robot_cfg)
     best: list = []

@@ -304,3 +304,50 @@ def test_each_baseline_runs_in_the_loop_on_the_tiny_scene(name, gaussians, tmp_p
         for it in iters:
             kinds |= set(pq.read_table(it / "generate_tasks" / "tasks.parquet")["kind"].to_pylist())
         assert kinds == {EXPLORATION, RECONSTRUCTION}
+
+
+def wall_faces():
+    """Vertices (V, 3) on the inner faces of frontier_world's south (y = 0.1 m) and north (y = 5.9 m) walls, every
+    2 cm, with normals all (0, -1, 0): right for the north wall, the wrong sign for the south one."""
+    x, z = np.meshgrid(np.arange(0.12, 5.9, 0.02), np.arange(0.12, 2.4, 0.02), indexing="ij")
+    south = np.stack([x.ravel(), np.full(x.size, 0.1), z.ravel()], axis=1)
+    north = np.stack([x.ravel(), np.full(x.size, 5.9), z.ravel()], axis=1)
+    vertices = np.concatenate([south, north])
+    return vertices, np.tile([0.0, -1.0, 0.0], (len(vertices), 1))
+
+
+def test_the_tsdf_surface_frontier_is_where_the_surface_meets_the_unknown_with_normals_to_the_free_side():
+    from scanfleet.stages.ms3dsr import tsdf_surface_frontier
+
+    grid = frontier_world()
+    vertices, normals = wall_faces()
+    points, n = tsdf_surface_frontier(grid, vertices, normals, 0.05)
+    assert len(points) > 50
+    # only the part of the walls beside the unknown east (x >= 4.5 m, within one 0.1 m cell)
+    assert points[:, 0].min() > 4.3
+    south = points[:, 1] < 3.0
+    assert south.any() and (~south).any()
+    np.testing.assert_allclose(n[south], [[0.0, 1.0, 0.0]] * int(south.sum()), atol=1e-9)  # turned toward the room
+    np.testing.assert_allclose(n[~south], [[0.0, -1.0, 0.0]] * int((~south).sum()), atol=1e-9)
+    # the frontier band limits the height
+    banded, _ = tsdf_surface_frontier(grid, vertices, normals, 0.05, k_range=(2, 10))
+    assert banded[:, 2].max() < 1.1 + 1e-9 and banded[:, 2].min() > 0.2 - 1e-9
+
+
+def test_ms3dsr_viewpoints_from_the_tsdf_surface_face_their_elements_from_free_space():
+    grid = frontier_world()
+    esdf = compute_esdf(grid, EsdfConfig(), ROBOT, np.array([[1.0, 1.0], [1.0, 5.0]]))
+    cfg = Ms3dsrConfig()
+    assert cfg.surface == "tsdf"
+    out = surface_element_tasks(grid, esdf, cfg, FrontierConfig(), 0.0, ROBOT, SENSOR, tsdf_surface=wall_faces())
+    tasks, elements = out.tasks, out.elements
+    assert tasks.num_rows >= 2
+    assert np.all(elements["x"].to_numpy() > 4.3)
+    vps = np.stack([tasks[c].to_numpy() for c in ("x", "y")], axis=1)
+    assert viewpoint_positions_free(vps, esdf, grid).all()
+    ny = elements["ny"].to_numpy()
+    assert np.all(np.sign(ny) == np.where(elements["y"].to_numpy() < 3.0, 1.0, -1.0))  # into the room
+    # without a TSDF surface it falls back to the occupancy cells, as with surface='occupancy'
+    fallback = surface_element_tasks(grid, esdf, cfg, FrontierConfig(), 0.0, ROBOT, SENSOR).elements
+    occupancy = surface_element_tasks(grid, esdf, Ms3dsrConfig(surface="occupancy"), FrontierConfig(), 0.0, ROBOT, SENSOR).elements
+    assert fallback.equals(occupancy)
