@@ -10,7 +10,7 @@ from typing import List, Optional
 
 import typer
 
-from scanfleet.errors import ScanfleetError
+from scanfleet.errors import ConfigError, ScanfleetError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Multi-robot autonomous 3D reconstruction: simulate, run, inspect and export.")
@@ -306,15 +306,26 @@ def bench(preset: str = typer.Option("smoke", "--preset", help="bench preset: sm
           results: Optional[Path] = typer.Option(Path("bench/results"), "--results",
                                                  help="keep each finished run's row here; skip the cells already here"),
           oracle: bool = typer.Option(False, "--oracle", help="also run each layout's exhaustive capture (the ceiling)"),
+          from_results: bool = typer.Option(False, "--from-results",
+                                            help="run nothing: the tables from the newest kept results cell of each "
+                                                 "scene, variant and seed (cells of several commits in one report)"),
           set_: Optional[List[str]] = SetOpt) -> None:
     """Run scenes x variants x seeds as one Prefect flow on Dask and write the paper's tables and plots."""
     _setup_logging(False)
     try:
         from scanfleet.config import parse_set_options
-        from scanfleet.flows.bench import run_bench
+        from scanfleet.flows.bench import report_from_results, run_bench
 
-        report = run_bench(preset, out, dask_address, workers, scenes or None, variants or None, seeds or None,
-                           parse_set_options(set_ or []) or None, results_dir=results, oracle=oracle)
+        if from_results:
+            if set_:
+                raise ConfigError("--from-results reads the kept cells as they are; --set has nothing to change there")
+            report = report_from_results(preset, out, scenes or None, variants or None, seeds or None,
+                                         results or Path("bench/results"))
+            for note in report["cells"]["replaced"]:
+                typer.echo(f"note: {note}")
+        else:
+            report = run_bench(preset, out, dask_address, workers, scenes or None, variants or None, seeds or None,
+                               parse_set_options(set_ or []) or None, results_dir=results, oracle=oracle)
     except ScanfleetError as exc:
         _fail(exc)
     for key in ("summary_md", "summary_csv"):

@@ -40,12 +40,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
+import pandas as pd
 from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
 
 from scanfleet.config import config_from_dict
 from scanfleet.configure import build_config
-from scanfleet.errors import ConfigError, ScanfleetError
+from scanfleet.errors import ConfigError, InputError, ScanfleetError
 from scanfleet.flows.bench_report import (COMPARISON_KEYS, COMPARISON_METHODS, EXTRA_METRICS,  # noqa: F401
                                           METRIC_COLUMNS, MetricColumn, aggregate, cell_path, curve_every_views,
                                           not_applicable_reason, paired_differences, read_cell, read_run_row,
@@ -308,6 +309,70 @@ def bench_flow(scenes: list[str], variants: list[str], seeds: list[int], preset:
     if failures:
         raise BenchRunsFailed(f"bench {name}: {len(failures)} of {len(runs)} runs failed ({', '.join(failures)}); "
                               f"the tables in {report['bench_dir']} cover the others; run the sweep again to resume", report)
+    return report
+
+
+def kept_cell_runs(results_dir: str | Path, scenes: list[str], variants: list[str], seeds: list[int] | None,
+                   preset: str, overrides: dict[str, Any] | None = None,
+                   scene_overrides: dict[str, dict[str, Any]] | None = None) -> tuple[list[SweepRun], list[str]]:
+    """The newest complete results cell of each (scene, variant, seed) made with the run preset, whatever code or
+    config made it, as SweepRuns (with the current code's config, and the cell's run id); notes on older cells
+    that a newer one replaced."""
+    runs, notes = [], []
+    for scene in scenes:
+        for variant in (_canonical_variant(v) for v in variants):
+            folder = Path(results_dir) / scene / variant
+            best: dict[int, tuple[str, str]] = {}
+            older: dict[int, list[str]] = {}
+            for path in sorted(folder.glob("*.csv")) if folder.is_dir() else []:
+                if path.name.endswith(".curve.csv") or f"-{preset}-" not in path.stem:
+                    continue
+                row = pd.read_csv(path, nrows=1).iloc[0]
+                if str(row.get("status", "complete")) != "complete":
+                    continue
+                seed, finished = int(row["seed"]), str(row.get("finished_at", ""))
+                if seeds is not None and seed not in seeds:
+                    continue
+                if seed in best and best[seed][0] >= finished:
+                    older.setdefault(seed, []).append(path.stem)
+                    continue
+                if seed in best:
+                    older.setdefault(seed, []).append(best[seed][1])
+                best[seed] = (finished, path.stem)
+            for seed in sorted(best):
+                config = build_config(preset, overrides={"scene": scene, "seed": seed, **variant_overrides(variant),
+                                                         **(scene_overrides or {}).get(scene, {}), **(overrides or {})})
+                runs.append(SweepRun(scene, variant, seed, config.to_dict(), best[seed][1]))
+                if seed in older:
+                    notes.append(f"{scene} {variant} seed {seed}: the newest cell {best[seed][1]} replaces "
+                                 f"{', '.join(sorted(older[seed]))}")
+    return runs, notes
+
+
+def report_from_results(preset: str = "default", out_dir: str | Path = "runs", scenes: list[str] | None = None,
+                        variants: list[str] | None = None, seeds: list[int] | None = None,
+                        results_dir: str | Path = "bench/results", name: str | None = None) -> dict:
+    """The bench's tables and plots from the kept results cells alone (nothing runs): the newest cell of each
+    (scene, variant, seed), so cells made by different commits of a long sweep make one report. The report dict of
+    write_bench_report, with the cells it used and the older ones it left out under 'cells'."""
+    if preset not in BENCH_PRESETS:
+        raise ConfigError(f"unknown bench preset {preset!r}; choose one of {', '.join(BENCH_PRESETS)}")
+    spec = BENCH_PRESETS[preset]
+    chosen_scenes = list(scenes or spec.scenes)
+    chosen_variants = list(variants or spec.variants or available_variants())
+    runs, notes = kept_cell_runs(results_dir, chosen_scenes, chosen_variants, seeds, spec.preset, spec.overrides,
+                                 spec.scene_overrides)
+    if not runs:
+        raise InputError(f"no complete results cell of preset {spec.preset!r} for {', '.join(chosen_scenes)} x "
+                         f"{', '.join(chosen_variants)} under {results_dir}: run `scanfleet bench` first")
+    for note in notes:
+        log.info("bench report: %s", note)
+    sweep = {"preset": spec.preset, "scenes": chosen_scenes, "variants": chosen_variants,
+             "seeds": sorted({r.seed for r in runs}), "overrides": {}, "n_workers": "(from kept results)",
+             "started_at": "(from kept results)", "from_results": str(results_dir)}
+    report = write_bench_report(out_dir, name or f"{preset}-from-results", runs, {r.run_id: _kept(r.run_id) for r in runs},
+                                {}, sweep, results_dir)
+    report["cells"] = {"used": [r.run_id for r in runs], "replaced": notes}
     return report
 
 

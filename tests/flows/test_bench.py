@@ -10,6 +10,7 @@ import textwrap
 import time
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
 import pytest
@@ -347,3 +348,29 @@ def test_sweep_killed_with_sigkill_halfway_and_started_again_reruns_only_the_unf
     assert [r["action"] for r in report["runs"]] == ["complete already", "resumed"]
     assert _snapshot(out / runs[0].run_id) == first_before
     _assert_resumed_after_first_iteration(out / runs[1].run_id)
+
+
+def test_a_report_from_the_kept_cells_alone_takes_the_newest_cell_of_each_seed(tmp_path):
+    """`scanfleet bench --from-results`: the smoke sweep's ten kept cells (committed under bench/results/studio) make
+    the same paired table without running anything; an older cell of the same seed (another commit's config) is
+    left out and named."""
+    import shutil
+
+    from scanfleet.flows.bench import report_from_results
+
+    kept = Path(__file__).resolve().parents[2] / "bench" / "results" / "studio"
+    results = tmp_path / "results"
+    shutil.copytree(kept, results / "studio")
+    v1 = sorted(p for p in (results / "studio" / "V1").glob("*.csv") if not p.name.endswith(".curve.csv"))
+    row = pd.read_csv(v1[0])
+    old_id = f"studio-smoke-r2-s{int(row['seed'][0])}-00000000"
+    row.assign(run_id=old_id, finished_at="2026-01-01T00:00:00+00:00", psnr_db=0.0).to_csv(
+        results / "studio" / "V1" / f"{old_id}.csv", index=False)
+    report = report_from_results("smoke", tmp_path / "runs", ["studio"], ["V1", "V6"], None, results)
+    assert len(report["cells"]["used"]) == 10 and old_id not in report["cells"]["used"]
+    assert len(report["cells"]["replaced"]) == 1 and "00000000" in report["cells"]["replaced"][0]
+    paired = pd.read_csv(report["paired_csv"])
+    v6_v1 = paired[(paired["reference"] == "V1") & (paired["method"] == "V6")].iloc[0]
+    assert v6_v1["n_pairs"] == 5
+    np.testing.assert_allclose(v6_v1["psnr_db_diff"], -1.49, atol=0.01)  # bench/RESULTS.md, the smoke sweep
+    assert "Paired differences" in Path(report["summary_md"]).read_text()
