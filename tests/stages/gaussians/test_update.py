@@ -118,7 +118,7 @@ def test_densify_splits_large_and_clones_small_gaussians_with_the_largest_gradie
 
 def test_densification_during_an_update_follows_the_loss(box_views):
     train, held_out = box_views
-    cfg = GaussianUpdateConfig(steps=30, seed_pixel_stride=2, densify_fraction=0.1)
+    cfg = GaussianUpdateConfig(steps=30, steps_per_new_frame=0, seed_pixel_stride=2, densify_fraction=0.1)
     gmap, rows = update_gaussians(None, train, [], cfg)
     (row,) = [r for r in rows if r["kind"] == "densify"]
     seeded = sum(r["n_added"] for r in rows if r["kind"] == "seed")
