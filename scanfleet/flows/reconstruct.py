@@ -8,6 +8,7 @@ from typing import Any, Callable
 
 from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
+from prefect.utilities.annotations import opaque
 
 from scanfleet.config import config_from_dict
 from scanfleet.run.pipeline import RunSummary, run_reconstruction
@@ -18,7 +19,10 @@ class PrefectExecutor:
     """Submits each stage as a Prefect task on the flow's task runner (threads by default).
 
     Caching is the run store's (content-addressed Parquet artifacts), so Prefect's own cache and
-    result persistence are off for these tasks.
+    result persistence are off for these tasks. The arguments go in `opaque`: Prefect would otherwise walk every
+    field of the run context and the maps looking for futures, while the stage running beside (update_tsdf next to
+    update_gaussians) changes them: "dictionary changed size during iteration" under load. The pipeline passes
+    results, never futures, so nothing is lost but Prefect's task-input edges.
     """
 
     def __init__(self) -> None:
@@ -27,7 +31,7 @@ class PrefectExecutor:
     def submit(self, name: str, fn: Callable, *args: Any):
         if name not in self._tasks:
             self._tasks[name] = task(fn, name=name, cache_policy=NO_CACHE, persist_result=False, log_prints=False)
-        return self._tasks[name].submit(*args)
+        return self._tasks[name].submit(*(opaque(arg) for arg in args))
 
 
 @flow(name="reconstruct", log_prints=False, validate_parameters=False)

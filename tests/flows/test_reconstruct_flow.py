@@ -119,3 +119,31 @@ def test_full_method_v6_smoke_run_makes_reconstruction_tasks_modes_and_smooth_pa
     assert modes_seen, "the mode assignment wrote no modes"
     assert (store_dirs[-1] / "generate_tasks" / "pois.parquet").is_file()
     assert summary.metrics["views"] <= 60 and summary.metrics["psnr_db"] > 0
+
+
+def test_the_prefect_executor_hands_stage_arguments_over_without_walking_them():
+    """Prefect walked every field of a stage's arguments looking for futures while the stage beside it changed the
+    maps: 'dictionary changed size during iteration' in the smoke flow under load. A mapping that fails whenever it
+    is walked stands for that here; the stage gets the very objects it was given."""
+    from dataclasses import dataclass, field
+
+    from prefect import flow
+
+    from scanfleet.flows.reconstruct import PrefectExecutor
+
+    class Changing(dict):
+        def items(self):
+            raise RuntimeError("dictionary changed size during iteration")
+
+    @dataclass
+    class Context:
+        maps: dict = field(default_factory=lambda: Changing(a=1))
+
+    ctx = Context()
+
+    @flow
+    def one_stage() -> bool:
+        got, n = PrefectExecutor().submit("stage", lambda c, n: (c, n), ctx, 3).result()
+        return got is ctx and n == 3
+
+    assert one_stage()
