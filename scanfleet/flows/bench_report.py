@@ -666,7 +666,8 @@ def plot_coverage_vs_views(out_dir: str | Path, path: Path, complete: pd.DataFra
 
 def plot_quality_vs_views(path: Path, complete: pd.DataFrame, curves: dict[str, pd.DataFrame]) -> Path | None:
     """Two rows of panels, one column per scene: observable recall and PSNR against views, per method the mean over
-    seeds (a run that stopped keeps its last value) with the band of its 95 % t-interval."""
+    seeds (a run that stopped keeps its last value) with the band of its 95 % t-interval, from the first view count
+    where every run of the method has a point."""
     import matplotlib.pyplot as plt
 
     from scanfleet.flows.curves import value_at_views
@@ -687,6 +688,10 @@ def plot_quality_vs_views(path: Path, complete: pd.DataFrame, curves: dict[str, 
                 if not runs:
                     continue
                 grid = np.unique(np.concatenate([np.asarray(c["views"], float) for c in runs]))
+                # from the view count where every run has a point: before it the few runs that have one make a
+                # t-interval of two or three values (t = 12.7 for two), a band that says nothing
+                first = max(float(np.asarray(c["views"], float)[np.isfinite(np.asarray(c[metric], float))].min()) for c in runs)
+                grid = grid[grid >= first]
                 values = np.array([[value_at_views(c, v, metric) for v in grid] for c in runs])
                 stats = [t_interval(values[:, j]) for j in range(len(grid))]
                 mean = np.array([m for m, _, _ in stats])
