@@ -200,6 +200,7 @@ def update_gaussians(gmap: GaussianMap | None, new_frames, keyframes_pool=(), cf
     densify_step = int(cfg.densify_at * n_steps) if cfg.densify_fraction > 0 else -1
     stats = GradientStats(len(gmap)) if densify_step > 0 else None
     n_densified = 0
+    n_blind = 0
     for step in range(n_steps):
         if step == densify_step:
             t0 = time.perf_counter()
@@ -221,14 +222,21 @@ def update_gaussians(gmap: GaussianMap | None, new_frames, keyframes_pool=(), cf
             color_sum += float(color_l1.detach())
             depth_sum += float(depth_l1.detach())
             mse_sum += float(((rgb.detach() - frame.rgb) ** 2).mean())
-        total.backward()
-        if stats is not None:
-            stats.collect()
-        opt.step()
+        if total.requires_grad:
+            total.backward()
+            if stats is not None:
+                stats.collect()
+            opt.step()
+        else:  # no Gaussian in any chosen frame's view (a camera turned away from the map): nothing to learn here
+            n_blind += 1
         k = len(chosen)
         psnr = 10 * math.log10(1.0 / max(mse_sum / k, 1e-12))
         rows.append(_row("step", step, chosen[0].frame_id if k == 1 else -1, float(total.detach()) / k, color_sum / k, depth_sum / k,
                          psnr, len(gmap), seconds=time.perf_counter() - t0))
+
+    if n_blind:
+        log.warning("update_gaussians: %d of %d steps drew frames that see no Gaussian; they trained nothing", n_blind,
+                    n_steps)
 
     # 3. Opacity (and oversize) pruning.
     with torch.no_grad():

@@ -132,3 +132,22 @@ def test_steps_grow_with_the_number_of_new_frames(box_views):
     for n_new in (1, 2):
         _, rows = update_gaussians(None, train[:n_new], [], cfg)
         assert sum(r["kind"] == "step" for r in rows) == 4 + round(2.5 * n_new)
+
+
+def test_a_frame_that_sees_no_gaussian_trains_nothing_instead_of_failing(box_views, caplog):
+    """A new frame with no valid depth (nothing to seed) facing away from the map renders no Gaussian, so its loss has
+    no gradient: backward() raised 'element 0 of tensors does not require grad' (four of five MS3DSR apartment runs)."""
+    from scanfleet.stages.gaussians.frames import TrainingFrame
+
+    train, held_out = box_views
+    cfg = GaussianUpdateConfig(steps=10, steps_per_new_frame=0, seed_pixel_stride=2, new_frame_share=1.0)
+    gmap, _ = update_gaussians(None, train[:2], [], cfg)
+    away = train[0].pose.copy()
+    away[:3, :3] = away[:3, :3] @ np.diag([-1.0, 1.0, -1.0])  # turned half a circle about the camera's y axis
+    blind = TrainingFrame(train[0].rgb, np.zeros_like(train[0].depth), away, train[0].K, frame_id=99)
+    before = gmap.means.detach().clone()
+    with caplog.at_level(logging.WARNING):
+        after, rows = update_gaussians(gmap, [blind], [], cfg)
+    assert sum(r["kind"] == "step" for r in rows) == 10
+    assert torch.equal(after.means.detach(), before)  # nothing was learnt from it
+    assert "see no Gaussian" in caplog.text
