@@ -322,23 +322,16 @@ def kept_cell_runs(results_dir: str | Path, scenes: list[str], variants: list[st
     for scene in scenes:
         for variant in (_canonical_variant(v) for v in variants):
             folder = Path(results_dir) / scene / variant
-            best: dict[int, tuple[str, str]] = {}
-            older: dict[int, list[str]] = {}
+            cells: dict[int, list[tuple[str, str]]] = {}  # seed -> (finished_at, run id)
             for path in sorted(folder.glob("*.csv")) if folder.is_dir() else []:
                 if path.name.endswith(".curve.csv") or f"-{preset}-" not in path.stem:
                     continue
                 row = pd.read_csv(path, nrows=1).iloc[0]
-                if str(row.get("status", "complete")) != "complete":
-                    continue
-                seed, finished = int(row["seed"]), str(row.get("finished_at", ""))
-                if seeds is not None and seed not in seeds:
-                    continue
-                if seed in best and best[seed][0] >= finished:
-                    older.setdefault(seed, []).append(path.stem)
-                    continue
-                if seed in best:
-                    older.setdefault(seed, []).append(best[seed][1])
-                best[seed] = (finished, path.stem)
+                seed = int(row["seed"])
+                if str(row.get("status", "complete")) == "complete" and (seeds is None or seed in seeds):
+                    cells.setdefault(seed, []).append((str(row.get("finished_at", "")), path.stem))
+            best = {seed: max(found) for seed, found in cells.items()}
+            older = {seed: [stem for _, stem in sorted(found)[:-1]] for seed, found in cells.items() if len(found) > 1}
             for seed in sorted(best):
                 config = build_config(preset, overrides={"scene": scene, "seed": seed, **variant_overrides(variant),
                                                          **(scene_overrides or {}).get(scene, {}), **(overrides or {})})

@@ -18,6 +18,7 @@ from pathlib import Path
 from types import ModuleType
 
 from scanfleet.config import RunConfig
+from scanfleet.hashing import sha256_file
 from scanfleet.store import code_version
 
 
@@ -59,7 +60,7 @@ class StageSpec:
             return version
         digest = hashlib.sha256(version.encode())
         for name in self.data:
-            digest.update(name.encode() + b"\0" + (PACKAGE_ROOT / name).read_bytes())
+            digest.update(f"{name}\0{sha256_file(PACKAGE_ROOT / name)}".encode())
         return digest.hexdigest()[:16]
 
     def all_outputs(self) -> tuple[str, ...]:

@@ -81,17 +81,21 @@ class Ms3dsrTasks(NamedTuple):
     timings: dict[str, float]
 
 
+def _near_frontier(grid: OccupancyGrid, k_range: tuple[int, int] | None) -> np.ndarray:
+    """(nx, ny, nz) bool: cells within one cell (26-neighbourhood) of a 3D frontier cell, in the z-layer range."""
+    frontier = frontier_flags(grid, np.zeros(3, np.int64), np.array(grid.shape) - 1, 6)
+    near = ndimage.binary_dilation(frontier, structure=np.ones((3, 3, 3), bool))
+    if k_range is not None:
+        near[:, :, :max(k_range[0], 0)] = False
+        near[:, :, k_range[1] + 1:] = False
+    return near
+
+
 def surface_frontier_cells(grid: OccupancyGrid, k_range: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Surface-frontier cells (M, 3) (occupied, within one cell of a 3D frontier cell) in the inclusive z-layer range,
     and their unit normals (M, 3) toward their free neighbours (zero when they have none)."""
-    shape = np.array(grid.shape)
     occupied = grid.observed & (grid.log_odds > grid.cfg.occupied_threshold)
-    frontier = frontier_flags(grid, np.zeros(3, np.int64), shape - 1, 6)
-    surface = occupied & ndimage.binary_dilation(frontier, structure=np.ones((3, 3, 3), bool))
-    if k_range is not None:
-        surface[:, :, :max(k_range[0], 0)] = False
-        surface[:, :, k_range[1] + 1:] = False
-    cells = np.argwhere(surface)
+    cells = np.argwhere(occupied & _near_frontier(grid, k_range))
     free = np.pad(grid.observed & ~occupied, 1, constant_values=False)
     normals = np.zeros((len(cells), 3))
     for o in _OFFSETS26:
@@ -110,12 +114,7 @@ def tsdf_surface_frontier(grid: OccupancyGrid, vertices: np.ndarray, normals: np
     vertices, normals = np.asarray(vertices, float).reshape(-1, 3), np.asarray(normals, float).reshape(-1, 3)
     if not len(vertices):
         return np.zeros((0, 3)), np.zeros((0, 3))
-    shape = np.array(grid.shape)
-    frontier = frontier_flags(grid, np.zeros(3, np.int64), shape - 1, 6)
-    near_frontier = ndimage.binary_dilation(frontier, structure=np.ones((3, 3, 3), bool))
-    if k_range is not None:
-        near_frontier[:, :, :max(k_range[0], 0)] = False
-        near_frontier[:, :, k_range[1] + 1:] = False
+    near_frontier = _near_frontier(grid, k_range)
     cells = grid.world_to_cell(vertices)
     inside = grid.inside(cells)
     keep = np.zeros(len(vertices), bool)
