@@ -903,6 +903,22 @@ class PruneConfig:
 
 
 @dataclass(frozen=True)
+class RefineConfig:
+    """The final 3DGS refinement: once the capture has ended, Adam steps on every frame of the run (drawn uniformly)."""
+
+    steps: int = 1000
+    """Adam steps of the final refinement (0 turns it off). The online updates leave the map under-trained (each
+    frame is visited about once); on make run's finished V1 map (600 frames) 300 more steps gave +2.4 dB held-out
+    PSNR, 600 +3.3 and 1200 +4.2, about 0.05 s per step here. The planner never sees the refined map: it changes
+    the final map and its metrics, not the views."""
+    seed: int = 0
+    """Random seed of the frame draws."""
+
+    def validate(self) -> None:
+        _require(self.steps >= 0, "refine.steps must be >= 0 (0 turns the final refinement off)")
+
+
+@dataclass(frozen=True)
 class ReconTaskConfig:
     """Reconstruction tasks (Algorithm 1): POIs on uncertain surface points, one best viewpoint per POI."""
 
@@ -1243,6 +1259,7 @@ class RunConfig:
     gaussians: GaussianUpdateConfig = field(default_factory=GaussianUpdateConfig)
     uncertainty: UncertaintyConfig = field(default_factory=UncertaintyConfig)
     prune: PruneConfig = field(default_factory=PruneConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
     recon_tasks: ReconTaskConfig = field(default_factory=ReconTaskConfig)
     modes: ModeConfig = field(default_factory=ModeConfig)
     improved_kmeans: ImprovedKMeansConfig = field(default_factory=ImprovedKMeansConfig)
@@ -1299,6 +1316,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "segment.packaged.grid_points": 0,
         # the tests' smoke runs check the wiring, not the 3DGS quality: 40 steps per update, not 40 + 2 per new frame
         "gaussians.steps_per_new_frame": 0.0,
+        "refine.steps": 20,
     },
     "default": {},
     "paper": {

@@ -8,7 +8,7 @@ import pytest
 
 from scanfleet.config import RunConfig, apply_overrides
 from scanfleet.run import dag
-from scanfleet.run.dag import OUTPUT_SCHEMA, STAGES, StageSpec, render_mermaid, render_text
+from scanfleet.run.dag import FINAL_STAGES, OUTPUT_SCHEMA, STAGES, StageSpec, render_mermaid, render_text
 from scanfleet.schema import ARTIFACTS
 from scanfleet.variants import VARIANTS, variant_overrides
 
@@ -21,13 +21,13 @@ def test_the_nine_stages_of_the_design_in_walk_order():
 
 
 def test_every_declared_output_has_a_schema():
-    missing = [(s.name, o) for s in STAGES for o in s.all_outputs() if OUTPUT_SCHEMA.get(o, o) not in ARTIFACTS]
+    missing = [(s.name, o) for s in STAGES + FINAL_STAGES for o in s.all_outputs() if OUTPUT_SCHEMA.get(o, o) not in ARTIFACTS]
     assert not missing
 
 
 def test_declared_sections_and_code_modules_exist():
     sections = {f.name for f in dataclasses.fields(RunConfig)}
-    for spec in STAGES:
+    for spec in STAGES + FINAL_STAGES:
         assert set(spec.config_sections) <= sections, spec.name
         assert all(dag.code_module(name) for name in spec.code)
         assert len(spec.code_version()) == 16
@@ -49,7 +49,8 @@ def test_inputs_name_earlier_stages_or_outside_values():
 
 def test_scanfleet_dag_text_lists_every_stage_with_inputs_and_outputs():
     text = render_text()
-    for spec in STAGES:
+    assert text.index("-- after the last iteration --") < text.index("refine_gaussians  [")
+    for spec in STAGES + FINAL_STAGES:
         block = text.split(f"{spec.name}  [")[1].split("\n  code:")[0]
         assert all(o in block for o in spec.outputs) and all(i in block for i in spec.inputs)
 

@@ -148,9 +148,10 @@ def _finite_mean(values: list[float]) -> float:
     return float(np.mean(finite)) if finite else float("nan")
 
 
-def novel_view_metrics(gmap, scene, config, renderer=None) -> tuple[list, list]:
+def novel_view_metrics(gmap, scene, config, renderer=None, online=None) -> tuple[list, list]:
     """PSNR and SSIM of a 3DGS map on the scene's held-out views, whole images and masked to the observable ground
-    truth; (metrics, [(rendered, truth) images])."""
+    truth; (metrics, [(rendered, truth) images]). `online`: the map before the final refinement, whose PSNR joins
+    the metrics as psnr_online_db and psnr_observable_online_db (the same views and truths)."""
     from scanfleet.evaluation.observable import ObservableSettings, observable_ground_truth
     from scanfleet.metrics import Metric
 
@@ -171,4 +172,12 @@ def novel_view_metrics(gmap, scene, config, renderer=None) -> tuple[list, list]:
                "share of the held-out pixels whose surface is in the observable ground truth"),
         Metric("gaussians", len(gmap), "count", "Gaussians in the final map"),
     ]
+    if online is not None:
+        online_scores, _ = image_quality(online, views, truths, masks, config)
+        metrics += [
+            Metric("psnr_online_db", _finite_mean(online_scores["psnr"]), "dB",
+                   "mean PSNR on the same views of the online map (the last iteration's, before the final refinement)"),
+            Metric("psnr_observable_online_db", _finite_mean(online_scores["psnr_observable"]), "dB",
+                   "the online map's PSNR over the observable pixels"),
+        ]
     return metrics, pairs

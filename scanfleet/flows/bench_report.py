@@ -77,7 +77,7 @@ METRIC_COLUMNS: tuple[MetricColumn, ...] = (
     MetricColumn("path_length_m", "P.L.", "m", 1, True, "efficiency"),
 )
 EXTRA_METRICS: tuple[str, ...] = (
-    "psnr_observable_db", "ssim", "ssim_observable", "accuracy_cm", "completion_cm", "recall", "accuracy_median_observable_cm",
+    "psnr_observable_db", "psnr_online_db", "ssim", "ssim_observable", "accuracy_cm", "completion_cm", "recall", "accuracy_median_observable_cm",
     "completion_median_observable_cm", "precision_observable", "observable_area_share", "recall_observable_auc",
     "T_sr_s", "coverage", "views", "iterations")
 """Also aggregated into summary.csv (not in the paper's tables)."""
@@ -384,9 +384,10 @@ def _metric_table(summary: pd.DataFrame, columns: list[MetricColumn], bold_parts
 
 
 def _equal_view_table(summary: pd.DataFrame, equal_views: int | None, budget: str) -> str | None:
-    """Recall and PSNR at the equal view count and at the budget, and the area under recall-vs-views."""
-    columns = [("recall_observable_at_eq", f"Recall@{equal_views}", 3), ("psnr_db_at_eq", f"PSNR@{equal_views} (dB)", 2),
-               ("recall_observable_at_budget", f"Recall@{budget}", 3), ("psnr_db_at_budget", f"PSNR@{budget} (dB)", 2),
+    """Recall and PSNR at the equal view count and at the budget, and the area under recall-vs-views. The curves'
+    PSNR is the online map's (each iteration's, as the planner had it), not the final refined one's."""
+    columns = [("recall_observable_at_eq", f"Recall@{equal_views}", 3), ("psnr_db_at_eq", f"online PSNR@{equal_views} (dB)", 2),
+               ("recall_observable_at_budget", f"Recall@{budget}", 3), ("psnr_db_at_budget", f"online PSNR@{budget} (dB)", 2),
                ("recall_observable_auc", "Recall AUC", 3)]
     if str(equal_views) == str(budget):  # every run took the whole budget: one count to show
         columns = [c for c in columns if not c[0].endswith("_at_budget")]
@@ -676,7 +677,7 @@ def plot_quality_vs_views(path: Path, complete: pd.DataFrame, curves: dict[str, 
     methods = list(dict.fromkeys(complete["method"]))
     colours = _method_colours(methods)
     styles = {m: LINE_STYLES[i % len(LINE_STYLES)] for i, m in enumerate(methods)}
-    metrics = [("recall_observable", "recall (observable GT)"), ("psnr_db", "PSNR (dB, held-out views)")]
+    metrics = [("recall_observable", "recall (observable GT)"), ("psnr_db", "PSNR (dB, held-out views, online map)")]
     fig, axes = plt.subplots(2, len(scenes), figsize=(4.8 * len(scenes), 7.2), squeeze=False)
     drawn = False
     for column, scene in enumerate(scenes):

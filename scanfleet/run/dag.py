@@ -128,7 +128,16 @@ STAGES: tuple[StageSpec, ...] = (
 )
 """The cached stages of one iteration, in the order the run walks them."""
 
-STAGE = {spec.name: spec for spec in STAGES}
+FINAL_STAGES: tuple[StageSpec, ...] = (
+    StageSpec("refine_gaussians", ("prune.gaussians | update_gaussians.gaussians (last iteration)",
+                                   "ingest.frames (every iteration)"),
+              ("gaussians", "training_log"), ("gaussians", "refine"),
+              ("scanfleet.stages.gaussians.refine", "scanfleet.stages.gaussians.update", "scanfleet.run.refinement"),
+              when="once after the last iteration: gaussians.enabled and refine.steps > 0"),
+)
+"""The cached stages run once after the last iteration (stored in its folder), before the final metrics."""
+
+STAGE = {spec.name: spec for spec in STAGES + FINAL_STAGES}
 
 OUTPUT_SCHEMA = {"next_views": "viewpoints"}
 """Outputs stored under another artifact's schema (the next views are viewpoints)."""
@@ -140,9 +149,11 @@ def stage(name: str) -> StageSpec:
 
 
 def render_text() -> str:
-    """The DAG as plain text: per stage, when it runs, its inputs and outputs."""
+    """The DAG as plain text: per stage (the iteration's, then the final ones), when it runs, its inputs and outputs."""
     lines = []
-    for spec in STAGES:
+    for spec in STAGES + FINAL_STAGES:
+        if spec is FINAL_STAGES[0]:
+            lines.append("-- after the last iteration --")
         lines.append(f"{spec.name}  [{spec.when}]")
         lines.append(f"  inputs:  {', '.join(spec.inputs)}")
         outputs = list(spec.outputs) + [f"({o})" for o in spec.optional_outputs]

@@ -34,17 +34,19 @@ from scanfleet.errors import StoreError
 from scanfleet.geometry import pose_to_viewpoint
 from scanfleet.determinism import deterministic
 from scanfleet.evaluation.geometry import geometry_against_scene
+from scanfleet.evaluation.views import novel_view_metrics as held_out_metrics
 from scanfleet.metrics import Metric, coverage, metrics_dict, metrics_table, reachable_free_space
 from scanfleet.plots import save_occupancy_topdown, save_run_topdown
 from scanfleet.run.captures import build_capture
 from scanfleet.run.context import MapState, RunContext, new_maps, restore_maps
 from scanfleet.run.control import STOP, RunProgress, RunStopped, stop_on_signals
 from scanfleet.run.dag import STAGES
-from scanfleet.run.perception import (GaussianState, SemanticState, gaussians_from_table, ingest_stage, novel_view_metrics,
+from scanfleet.run.perception import (GaussianState, SemanticState, gaussians_from_table, ingest_stage,
                                       prune_due, prune_stage, save_view_pairs, segment_stage, segmentation_available,
                                       segmentation_metrics, update_gaussians_stage, update_tsdf_stage)
 from scanfleet.run.planning import (PLANNER_STAGES, PlannerState, assign_modes_stage, budget_views, cluster_stage,
                                     generate_tasks_stage, plan_paths_stage, planning_time_rows, robot_states, robots_table)
+from scanfleet.run.refinement import last_gaussians, refine_gaussians_stage
 from scanfleet.stages.occupancy import OccupancyGrid
 from scanfleet.stages.tsdf import mesh_to_tables
 from scanfleet.store import RunStore, StageOutputs, atomic_write_bytes, table_to_parquet_bytes
@@ -446,17 +448,20 @@ def finalize_run(ctx: RunContext, maps: MapState, views: int, iterations: int) -
 
 
 def _gaussian_products(ctx: RunContext, last_iteration: int) -> list:
-    """The final 3DGS map as a standard PLY, its novel-view PSNR/SSIM and a few rendered test views."""
+    """The final 3DGS map (the online one after the final refinement) as a standard PLY, its novel-view PSNR/SSIM
+    (and the online map's PSNR beside) and a few rendered test views."""
     from scanfleet.stages.gaussians.ply import write_gaussian_ply  # imports torch: only runs with a 3DGS map need it
 
-    last = ctx.store.outputs(last_iteration, "prune") or ctx.store.outputs(last_iteration, "update_gaussians")
-    if last is None:
+    online = last_gaussians(ctx, last_iteration)
+    if online is None:
         return []
-    gmap = gaussians_from_table(last.table("gaussians"))
+    refined = refine_gaussians_stage(ctx, last_iteration, online) if ctx.config.refine.steps > 0 else None
+    gmap = gaussians_from_table((refined or online).table("gaussians"))
     write_gaussian_ply(ctx.store.final_dir / "gaussians.ply", gmap)
     if ctx.scene is None or not hasattr(ctx.capture, "source") or not hasattr(ctx.capture.source, "renderer"):
         return []
-    metrics, pairs = novel_view_metrics(ctx, gmap)
+    online_map = gaussians_from_table(online.table("gaussians")) if refined is not None else None
+    metrics, pairs = held_out_metrics(gmap, ctx.scene, ctx.config, ctx.capture.source.renderer, online=online_map)
     save_view_pairs(pairs, ctx.store.final_dir / "test_views")
     return metrics
 

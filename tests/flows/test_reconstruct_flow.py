@@ -147,3 +147,19 @@ def test_the_prefect_executor_hands_stage_arguments_over_without_walking_them():
         return got is ctx and n == 3
 
     assert one_stage()
+
+
+def test_the_final_refinement_changes_only_the_final_map_and_is_cached(tmp_path):
+    base = build_config("smoke", overrides={"capture.view_budget": 24, "variant": "V1", "refine.steps": 0})
+    first = run_reconstruction(base, tmp_path, progress=False)
+    assert "psnr_online_db" not in first.metrics
+    refined = build_config("smoke", overrides={"capture.view_budget": 24, "variant": "V1", "refine.steps": 60})
+    second = run_reconstruction(refined, tmp_path, progress=False)
+    # every iteration stage comes from the shared cache: the planner never sees the refined map
+    assert all(r["cache_hit"] for r in _timings(second.run_dir) if not r["stage"].startswith("T_"))
+    assert second.stages_recomputed == 1  # refine_gaussians alone
+    last = max(second.run_dir.glob("iter_*"))
+    assert (last / "refine_gaussians" / "gaussians.parquet").is_file()
+    assert second.metrics["psnr_online_db"] == pytest.approx(first.metrics["psnr_db"])
+    assert second.metrics["psnr_db"] > second.metrics["psnr_online_db"]
+    assert run_reconstruction(refined, tmp_path, progress=False).stages_recomputed == 0
