@@ -16,7 +16,6 @@ import numpy as np
 import pyarrow as pa
 
 from scanfleet.evaluation.views import config_held_out_views
-from scanfleet.evaluation.views import novel_view_metrics as held_out_metrics
 from scanfleet.frames import table_to_frames
 from scanfleet.geometry import viewpoint_to_pose, world_to_camera
 from scanfleet.metrics import Metric
@@ -378,11 +377,6 @@ def render_quality(gmap, views: np.ndarray, truths: list[np.ndarray], config) ->
         ssims.append(ssim(image, truth))
         pairs.append((image, truth))
     return psnrs, ssims, pairs
-
-
-def novel_view_metrics(ctx: RunContext, gmap) -> tuple[list, list]:
-    """PSNR and SSIM (whole images and the observable surface) of the 3DGS map on the scene's held-out views."""
-    return held_out_metrics(gmap, ctx.scene, ctx.config, ctx.capture.source.renderer)
 
 
 def save_view_pairs(pairs: list, folder, limit: int = 4) -> None:

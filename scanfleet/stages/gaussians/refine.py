@@ -19,7 +19,7 @@ from scanfleet.config import GaussianUpdateConfig, RefineConfig
 from scanfleet.stages.gaussians.frames import prepare_frame
 from scanfleet.stages.gaussians.model import GaussianMap
 # the online update's own optimiser and log rows: the refinement must train exactly as the updates do
-from scanfleet.stages.gaussians.update import _optimizer, _row, frame_losses
+from scanfleet.stages.gaussians.update import _optimizer, _row, frame_losses, prune_faint
 
 log = logging.getLogger(__name__)
 
@@ -67,12 +67,7 @@ def refine_gaussians(gmap: GaussianMap, frames, gaussians: GaussianUpdateConfig 
                          seconds=time.perf_counter() - t0))
     if blind:
         log.warning("refine_gaussians: %d of %d steps drew frames that see no Gaussian", blind, cfg.steps)
-    with torch.no_grad():
-        keep = (gmap.opacities >= gaussians.prune_opacity) & (gmap.scales.amax(dim=1) <= 2 * gaussians.max_scale)
-        keep &= torch.isfinite(gmap.means).all(dim=1)
-    n_pruned = int((~keep).sum())
-    if n_pruned:
-        gmap = gmap.select(keep)
+    gmap, n_pruned = prune_faint(gmap, gaussians)
     rows.append(_row("prune", n_gaussians=len(gmap), n_pruned=n_pruned, seconds=time.perf_counter() - t_start))
     log.info("refine_gaussians: %d steps on %d frames, %d Gaussians (%d pruned), %.1f s", cfg.steps, len(prepared),
              len(gmap), n_pruned, time.perf_counter() - t_start)

@@ -140,6 +140,15 @@ def _optimizer(gmap: GaussianMap, cfg: GaussianUpdateConfig) -> torch.optim.Adam
     return torch.optim.Adam(groups, eps=1e-15, fused=gmap.means.dtype in (torch.float32, torch.float64))
 
 
+def prune_faint(gmap: GaussianMap, cfg: GaussianUpdateConfig) -> tuple[GaussianMap, int]:
+    """Remove Gaussians below cfg.prune_opacity, larger than 2 cfg.max_scale or with a non-finite mean; (map, removed)."""
+    with torch.no_grad():
+        keep = (gmap.opacities >= cfg.prune_opacity) & (gmap.scales.amax(dim=1) <= 2 * cfg.max_scale)
+        keep &= torch.isfinite(gmap.means).all(dim=1)
+    n_pruned = int((~keep).sum())
+    return (gmap.select(keep) if n_pruned else gmap), n_pruned
+
+
 def update_steps(cfg: GaussianUpdateConfig, n_new_frames: int) -> int:
     """Adam steps of one update: cfg.steps plus cfg.steps_per_new_frame per new frame (rounded)."""
     return cfg.steps + int(round(cfg.steps_per_new_frame * n_new_frames))
@@ -239,12 +248,7 @@ def update_gaussians(gmap: GaussianMap | None, new_frames, keyframes_pool=(), cf
                     n_steps)
 
     # 3. Opacity (and oversize) pruning.
-    with torch.no_grad():
-        keep = (gmap.opacities >= cfg.prune_opacity) & (gmap.scales.amax(dim=1) <= 2 * cfg.max_scale)
-        keep &= torch.isfinite(gmap.means).all(dim=1)
-    n_pruned = int((~keep).sum())
-    if n_pruned:
-        gmap = gmap.select(keep)
+    gmap, n_pruned = prune_faint(gmap, cfg)
     rows.append(_row("prune", n_gaussians=len(gmap), n_pruned=n_pruned, seconds=time.perf_counter() - t_start))
     log.info("update_gaussians: %d new frames, %d Gaussians (%d pruned), %.2f s", len(new), len(gmap), n_pruned,
              time.perf_counter() - t_start)
