@@ -17,6 +17,9 @@ two variants is a config field that a stage reads:
 - `segment.objectness_control`: 'observed' (the paper's C^1) for every variant but the control V6-CONTROL,
   whose 'shuffled' C^1 (each iteration's values permuted among the instances) keeps O_rec's size and cuts its
   link to what was seen, so a sweep can say how much the semantic gate itself adds;
+- `segment.proposer`: left to 'auto' (the simulated detector on built-in scenes) for every variant but V6-PACKAGED,
+  which segments with the packaged image models (MobileSAM masks, COCO detector and ImageNet classifier labels), so
+  a sweep can say what V6 keeps of its quality when its semantics come from the RGB images instead of the simulator;
 - `paths.trajectory_backend`: 'bspline' for every variant and both baselines (one motion model, so that Table I
   and Table II compare planners, not motion models; issue 15). 'polyline' is a debugging backend under the same
   v_max / a_max limits.
@@ -36,9 +39,9 @@ from scanfleet.errors import ConfigError
 
 BASELINES = ("ACAMS", "MS3DSR")
 """The re-implemented planners of the paper's Table II (not ablation variants)."""
-CONTROLS = ("V6-CONTROL", "V6-GLOBAL")
-"""Controls: V6 with one ingredient cut from the observations, or one departure from the paper undone (not one of the
-paper's ablations)."""
+CONTROLS = ("V6-CONTROL", "V6-GLOBAL", "V6-PACKAGED")
+"""Controls: V6 with one ingredient cut from the observations, one departure from the paper undone, or its
+perception from the images instead of the simulator (not one of the paper's ablations)."""
 
 
 @dataclass(frozen=True)
@@ -56,7 +59,8 @@ class Variant:
 # What every ablation variant shares; each variant below states only what it changes.
 _FRONTIER_SWARM = {"tasks.source": "frontiers", "tasks.use_pitch": True, "recon_tasks.source": "none", "modes.enabled": False,
                    "cluster.method": "plain", "improved_kmeans.capacity_model": "improved",
-                   "paths.trajectory_backend": "bspline", "segment.objectness_control": "observed", "modes.split": "component"}
+                   "paths.trajectory_backend": "bspline", "segment.objectness_control": "observed", "modes.split": "component",
+                   "segment.proposer": "auto"}
 
 VARIANTS: dict[str, Variant] = {
     "V1": Variant("V1", "FUEL swarm: exploration tasks only, camera pitch fixed at 0, all tasks in one pool, plain K-means",
@@ -85,6 +89,11 @@ VARIANTS: dict[str, Variant] = {
                          "reading for one connected space) instead of one split per part of the free space",
                          {**_FRONTIER_SWARM, "recon_tasks.source": "semantic", "modes.enabled": True,
                           "cluster.method": "improved_kmeans", "modes.split": "global"}),
+    "V6-PACKAGED": Variant("V6-PACKAGED", "perception check: V6 with its 2D proposals from the packaged image models "
+                           "(segment.proposer 'packaged': MobileSAM masks, COCO detector and ImageNet classifier labels) "
+                           "instead of the simulator's ground-truth masks",
+                           {**_FRONTIER_SWARM, "recon_tasks.source": "semantic", "modes.enabled": True,
+                            "cluster.method": "improved_kmeans", "segment.proposer": "packaged"}),
 }
 
 DEFAULT_VARIANT = "V6"

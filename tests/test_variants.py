@@ -162,10 +162,14 @@ def test_a_run_stored_before_variants_were_fields_resumes_as_its_variant():
 
 
 def test_the_control_is_v6_with_objectness_cut_from_the_observations():
-    assert list(VARIANTS)[8:] == list(CONTROLS) == ["V6-CONTROL", "V6-GLOBAL"]
+    assert list(VARIANTS)[8:] == list(CONTROLS) == ["V6-CONTROL", "V6-GLOBAL", "V6-PACKAGED"]
     control, v6 = VARIANTS["V6-CONTROL"].values, VARIANTS["V6"].values
     assert {k for k in control if control[k] != v6[k]} == {"segment.objectness_control"}
     fleet_wide = VARIANTS["V6-GLOBAL"].values
     assert {k: fleet_wide[k] for k in fleet_wide if fleet_wide[k] != v6[k]} == {"modes.split": "global"}
+    packaged = VARIANTS["V6-PACKAGED"].values
+    assert {k: packaged[k] for k in packaged if packaged[k] != v6[k]} == {"segment.proposer": "packaged"}
+    assert build_config("smoke", overrides={"variant": "V6-PACKAGED", "scene": "studio"}).segment.proposer == "packaged"
+    assert build_config("smoke", overrides={"variant": "V6", "scene": "studio"}).segment.proposer == "auto"
     assert control["segment.objectness_control"] == "shuffled" and set(column("segment.objectness_control")) == {"observed"}
     assert build_config("smoke", overrides={"variant": "v6-control"}).segment.objectness_control == "shuffled"
