@@ -1000,9 +1000,17 @@ class ModeConfig:
     for one connected space). With 'global', robots in separate parts early on took the reconstruction mode where
     few reconstruction tasks lay while most lay with explorers: 24 of 30 reconstruction tasks went unassigned in
     make run's second iteration."""
+    share: str = "tasks"
+    """How many robots reconstruct: 'tasks' (the paper: the fleet, or each part of it, is split by the ratio of its
+    exploration and reconstruction task counts) or 'exploration_first' (every robot that reaches an exploration task
+    explores; a robot reconstructs only when none is left for it, so reconstruction uses the views left after the
+    exploration). Measured reason for the second: on house V6 trails V1 by 0.082 recall with the paper's split, its
+    exploring robots as productive as V1's but fewer (bench/RESULTS.md)."""
 
     def validate(self) -> None:
         _require(self.d_local > 0, "modes.d_local must be positive")
+        _require(self.share in ("tasks", "exploration_first"),
+                 f"modes.share must be 'tasks' or 'exploration_first', not {self.share!r}")
         _require(self.min_robots_per_mode in (0, 1), "modes.min_robots_per_mode must be 0 or 1")
         _require(self.split in ("component", "global"), f"modes.split must be 'component' or 'global', not {self.split!r}")
 
@@ -1293,6 +1301,21 @@ class RunConfig:
     def section_json(self, name: str) -> str:
         """Canonical JSON of one section, used in stage cache keys."""
         return json.dumps(dataclasses.asdict(getattr(self, name)), sort_keys=True)
+
+
+# Fields added after results cells were kept (bench/results/), with their defaults: a config holding one of them at its
+# default gets the run id it had before the field existed (`run_id_dict`), so a sweep continues from its kept cells.
+DIGEST_NEUTRAL_DEFAULTS: dict[str, Any] = {"modes.share": "tasks"}
+
+
+def run_id_dict(config: "RunConfig") -> dict[str, Any]:
+    """The config dict a run id hashes: to_dict() without the DIGEST_NEUTRAL_DEFAULTS fields that hold their default."""
+    data = config.to_dict()
+    for dotted, default in DIGEST_NEUTRAL_DEFAULTS.items():
+        section, field_name = dotted.split(".")
+        if data.get(section, {}).get(field_name) == default:
+            del data[section][field_name]
+    return data
 
 
 # Presets are overrides on the defaults. smoke: tiny and fast for tests; default: what `make run`

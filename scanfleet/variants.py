@@ -20,6 +20,8 @@ two variants is a config field that a stage reads:
 - `segment.proposer`: left to 'auto' (the simulated detector on built-in scenes) for every variant but V6-PACKAGED,
   which segments with the packaged image models (MobileSAM masks, COCO detector and ImageNet classifier labels), so
   a sweep can say what V6 keeps of its quality when its semantics come from the RGB images instead of the simulator;
+- `modes.share`: 'tasks' (the paper's split of the robots by the task counts) for every variant but V6-EXPLORE-FIRST,
+  whose robots reconstruct only when no exploration task is left for them;
 - `paths.trajectory_backend`: 'bspline' for every variant and both baselines (one motion model, so that Table I
   and Table II compare planners, not motion models; issue 15). 'polyline' is a debugging backend under the same
   v_max / a_max limits.
@@ -39,9 +41,9 @@ from scanfleet.errors import ConfigError
 
 BASELINES = ("ACAMS", "MS3DSR")
 """The re-implemented planners of the paper's Table II (not ablation variants)."""
-CONTROLS = ("V6-CONTROL", "V6-GLOBAL", "V6-PACKAGED")
-"""Controls: V6 with one ingredient cut from the observations, one departure from the paper undone, or its
-perception from the images instead of the simulator (not one of the paper's ablations)."""
+CONTROLS = ("V6-CONTROL", "V6-GLOBAL", "V6-PACKAGED", "V6-EXPLORE-FIRST")
+"""Controls: V6 with one ingredient cut from the observations, one departure from the paper undone, its perception
+from the images instead of the simulator, or its mode share changed on a measured reason (not the paper's ablations)."""
 
 
 @dataclass(frozen=True)
@@ -60,7 +62,7 @@ class Variant:
 _FRONTIER_SWARM = {"tasks.source": "frontiers", "tasks.use_pitch": True, "recon_tasks.source": "none", "modes.enabled": False,
                    "cluster.method": "plain", "improved_kmeans.capacity_model": "improved",
                    "paths.trajectory_backend": "bspline", "segment.objectness_control": "observed", "modes.split": "component",
-                   "segment.proposer": "auto"}
+                   "segment.proposer": "auto", "modes.share": "tasks"}
 
 VARIANTS: dict[str, Variant] = {
     "V1": Variant("V1", "FUEL swarm: exploration tasks only, camera pitch fixed at 0, all tasks in one pool, plain K-means",
@@ -94,6 +96,11 @@ VARIANTS: dict[str, Variant] = {
                            "instead of the simulator's ground-truth masks",
                            {**_FRONTIER_SWARM, "recon_tasks.source": "semantic", "modes.enabled": True,
                             "cluster.method": "improved_kmeans", "segment.proposer": "packaged"}),
+    "V6-EXPLORE-FIRST": Variant("V6-EXPLORE-FIRST", "change check: V6 whose robots reconstruct only when no exploration "
+                                "task is left for them (modes.share 'exploration_first') instead of the paper's split by "
+                                "the task counts",
+                                {**_FRONTIER_SWARM, "recon_tasks.source": "semantic", "modes.enabled": True,
+                                 "cluster.method": "improved_kmeans", "modes.share": "exploration_first"}),
 }
 
 DEFAULT_VARIANT = "V6"

@@ -162,7 +162,8 @@ def test_a_run_stored_before_variants_were_fields_resumes_as_its_variant():
 
 
 def test_the_control_is_v6_with_objectness_cut_from_the_observations():
-    assert list(VARIANTS)[8:] == list(CONTROLS) == ["V6-CONTROL", "V6-GLOBAL", "V6-PACKAGED"]
+    assert list(VARIANTS)[8:] == list(CONTROLS) == ["V6-CONTROL", "V6-GLOBAL", "V6-PACKAGED",
+                                                      "V6-EXPLORE-FIRST"]
     control, v6 = VARIANTS["V6-CONTROL"].values, VARIANTS["V6"].values
     assert {k for k in control if control[k] != v6[k]} == {"segment.objectness_control"}
     fleet_wide = VARIANTS["V6-GLOBAL"].values
@@ -171,5 +172,19 @@ def test_the_control_is_v6_with_objectness_cut_from_the_observations():
     assert {k: packaged[k] for k in packaged if packaged[k] != v6[k]} == {"segment.proposer": "packaged"}
     assert build_config("smoke", overrides={"variant": "V6-PACKAGED", "scene": "studio"}).segment.proposer == "packaged"
     assert build_config("smoke", overrides={"variant": "V6", "scene": "studio"}).segment.proposer == "auto"
+    first = VARIANTS["V6-EXPLORE-FIRST"].values
+    assert {k: first[k] for k in first if first[k] != v6[k]} == {"modes.share": "exploration_first"}
     assert control["segment.objectness_control"] == "shuffled" and set(column("segment.objectness_control")) == {"observed"}
     assert build_config("smoke", overrides={"variant": "v6-control"}).segment.objectness_control == "shuffled"
+
+
+def test_a_field_added_after_cells_were_kept_leaves_the_run_ids_as_they_were():
+    """bench/results/ holds cells by run id: modes.share at its default must not change V6's (kept) id."""
+    from scanfleet.config import DIGEST_NEUTRAL_DEFAULTS, run_id_dict
+    from scanfleet.run.pipeline import default_run_id
+
+    v6 = build_config("default", overrides={**variant_overrides("V6"), "scene": "house"})
+    assert default_run_id(v6) == "house-default-r4-s0-5df010ea"  # bench/results/house/V6/, made before the field
+    assert "share" not in run_id_dict(v6)["modes"] and v6.to_dict()["modes"]["share"] == DIGEST_NEUTRAL_DEFAULTS["modes.share"]
+    first = build_config("default", overrides={**variant_overrides("V6-EXPLORE-FIRST"), "scene": "house"})
+    assert run_id_dict(first)["modes"]["share"] == "exploration_first" and default_run_id(first) != default_run_id(v6)

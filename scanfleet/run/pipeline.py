@@ -28,7 +28,7 @@ from tqdm.contrib.logging import logging_redirect_tqdm
 
 from scanfleet import __version__
 from scanfleet.activity import activity_metrics, robot_activity, save_activity_plot, stored_activity_inputs
-from scanfleet.config import RunConfig
+from scanfleet.config import RunConfig, run_id_dict
 from scanfleet.configure import stored_config
 from scanfleet.errors import StoreError
 from scanfleet.geometry import pose_to_viewpoint
@@ -89,7 +89,7 @@ def _versions() -> dict[str, str]:
 
 def default_run_id(config: RunConfig) -> str:
     """A run id that is the same for the same config: <scene>-<preset>-r<robots>-s<seed>-<config hash>."""
-    digest = hashlib.sha256(json.dumps(config.to_dict(), sort_keys=True).encode()).hexdigest()[:8]
+    digest = hashlib.sha256(json.dumps(run_id_dict(config), sort_keys=True).encode()).hexdigest()[:8]
     scene = Path(config.scene).stem if ("/" in config.scene or "." in config.scene) else config.scene
     return f"{scene}-{config.preset}-r{config.robots}-s{config.seed}-{digest}"
 

@@ -20,6 +20,10 @@ reconstruct objects only others can get to). A robot that reaches tasks of one k
 reach both kinds fill the rest of the global split by rank. A robot that reaches no task at all is left
 out of the split and ranked last, in exploration mode (it has nothing to do until the map around it opens up).
 
+Exploration first (`ModeConfig.share` = 'exploration_first', not the paper's): the global share is replaced by "every
+robot that reaches an exploration task explores"; the robots that reach only reconstruction tasks reconstruct, so
+reconstruction takes the views left once a robot's part of the map has no frontier.
+
 Parts of the free space (`ModeConfig.split` = 'component', the default): robots that reach different task sets
 (early on, unknown space often parts them) are split part by part, each part's robots by the tasks they reach,
 so that reconstruction robots stand where reconstruction tasks are; 'global' takes one split over the whole fleet.
@@ -136,7 +140,10 @@ def assign_modes(exploration_tasks: pa.Table | None, reconstruction_tasks: pa.Ta
     rank_order = np.lexsort((np.arange(n_robots), nearest_exp, -n_exp_local, -score, ~active))
     rank = np.empty(n_robots, np.int64)
     rank[rank_order] = np.arange(n_robots)
-    n_explore = exploring_robot_count(n_exp, n_rec, int(active.sum()), cfg.min_robots_per_mode)
+    if cfg.share == "exploration_first":  # every robot that reaches an exploration task explores
+        n_explore = int(active.sum()) if n_exp else 0
+    else:
+        n_explore = exploring_robot_count(n_exp, n_rec, int(active.sum()), cfg.min_robots_per_mode)
     # a robot reaching tasks of one kind only takes that mode; the others fill the rest of the split by rank
     forced_exp = active & reach_exp & ~reach_rec
     flexible = active & reach_exp & reach_rec

@@ -54,7 +54,7 @@ def test_variant_overrides_make_the_run_that_variant_and_unknown_names_list_the_
 
 def test_the_baselines_are_variants_a_sweep_can_run():
     assert bench.available_variants() == ["V1", "V2", "V3", "V4", "V5", "V6", "ACAMS", "MS3DSR", "V6-CONTROL", "V6-GLOBAL",
-                                         "V6-PACKAGED"]
+                                         "V6-PACKAGED", "V6-EXPLORE-FIRST"]
     for name in ("acams", "MS3DSR"):
         config = build_config("smoke", overrides=variant_overrides(name))
         assert config.variant == name.upper() and config.paths.trajectory_backend == "bspline"

@@ -181,3 +181,24 @@ def test_each_part_of_the_free_space_splits_its_own_robots():
                       np.c_[rec_reach, np.zeros(len(rec_reach), bool)])
     assert m5.modes["rank"].to_pylist()[4] == 4 and m5.timings["n_idle"] == 1
     assert m5.modes["mode"].to_pylist()[:4] == modes
+
+
+def test_exploration_first_reconstructs_only_where_no_exploration_task_is_left():
+    # robots 0 and 1 share a part with exploration and reconstruction tasks, robot 2's part has reconstruction
+    # tasks only. The paper's share (4 : 6 over the pair) sends one of the pair to reconstruct; exploration first
+    # keeps both exploring, and only robot 2, with no frontier left in its part, reconstructs
+    robots = robots_at([[0, 0], [1, 0], [30, 0]])
+    exp = tasks_at([[0.5, 0], [1.5, 0], [2.5, 0], [3.5, 0]], "exploration")
+    rec = tasks_at([[0, 1], [1, 1], [2, 1], [3, 1], [4, 1], [5, 1], [30, 1], [31, 1]], "reconstruction", 1_000_000)
+    exp_reach = np.array([[True, True, False]] * 4)
+    rec_reach = np.array([[True, True, False]] * 6 + [[False, False, True]] * 2)
+    paper = assign_modes(exp, rec, robots, ModeConfig(), exp_reach, rec_reach).modes["mode"].to_pylist()
+    assert paper.count("reconstruction") == 2 and paper[2] == "reconstruction"
+    first = assign_modes(exp, rec, robots, ModeConfig(share="exploration_first"), exp_reach, rec_reach).modes
+    assert first["mode"].to_pylist() == ["exploration", "exploration", "reconstruction"]
+    # once no exploration task is left anywhere, every robot reconstructs, as with the paper's share
+    done = assign_modes(tasks_at(np.zeros((0, 2)), "exploration"), rec, robots, ModeConfig(share="exploration_first"),
+                        None, rec_reach).modes
+    assert set(done["mode"].to_pylist()) == {"reconstruction"}
+    with pytest.raises(ConfigError, match="modes.share"):
+        ModeConfig(share="half").validate()
