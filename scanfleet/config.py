@@ -269,8 +269,12 @@ class TsdfConfig:
     """Preallocated hash capacity in blocks; the map grows past it, at a cost."""
     depth_max: float = 5.0
     """Depth beyond this (metres) is not integrated."""
-    weight_threshold: float = 1.0
-    """Minimum integration weight of a voxel used for meshing and surface points."""
+    min_weight: int = 1
+    """A voxel is meshed (and gives surface points) when at least this many frames were integrated into it. It
+    replaces `weight_threshold`, which was passed to Open3D's extract_triangle_mesh as is: that test is strict
+    (weight > threshold), so the old default 1.0 dropped every surface seen in one frame only: the spin's whole
+    first map on house (MS3DSR then found no surface and stopped), and on finished runs 2-3 % of the observable
+    recall (bench/RESULTS.md). Runs stored with weight_threshold t read back as min_weight floor(t) + 1."""
 
     def validate(self) -> None:
         _require(0.005 <= self.voxel_size <= 0.5, "tsdf.voxel_size must be in [0.005, 0.5] m")
@@ -278,7 +282,7 @@ class TsdfConfig:
         _require(self.block_resolution in (4, 8, 16), "tsdf.block_resolution must be 4, 8 or 16")
         _require(self.block_count >= 100, "tsdf.block_count must be at least 100")
         _require(self.depth_max > 0, "tsdf.depth_max must be positive")
-        _require(self.weight_threshold >= 0, "tsdf.weight_threshold must be non-negative")
+        _require(self.min_weight >= 1, "tsdf.min_weight must be at least 1 (a voxel no frame reached has no surface)")
 
 
 @dataclass(frozen=True)

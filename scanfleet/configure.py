@@ -8,6 +8,7 @@ overrides, so either can still change any of them.
 from __future__ import annotations
 
 import difflib
+import math
 from typing import Any
 
 from scanfleet.config import PRESETS, RunConfig, apply_overrides, config_from_dict, load_config_file
@@ -52,9 +53,13 @@ def stored_config(data: dict[str, Any]) -> RunConfig:
 
     A run stored before the variants became config fields lacks NEW_VARIANT_FIELDS, and its recon_tasks.source was
     read by nothing (the variant's name chose the reconstruction tasks): those are taken from the variant the run
-    names, so that resuming or re-running it plans as it did.
+    names, so that resuming or re-running it plans as it did. A run stored with tsdf.weight_threshold t (meshed where
+    weight > t) reads back as tsdf.min_weight floor(t) + 1, the same voxels.
     """
     data = {section: dict(value) if isinstance(value, dict) else value for section, value in data.items()}
+    tsdf = data.get("tsdf")
+    if isinstance(tsdf, dict) and "weight_threshold" in tsdf:  # Open3D's strict weight > t, in whole frames
+        tsdf["min_weight"] = int(math.floor(float(tsdf.pop("weight_threshold")))) + 1
     name = str(data.get("variant", "V6"))
     old = any(isinstance(data.get(key.split(".")[0]), dict) and key.split(".")[1] not in data[key.split(".")[0]]
               for key in NEW_VARIANT_FIELDS)

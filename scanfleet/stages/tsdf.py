@@ -63,7 +63,8 @@ class TsdfMap:
         """Marching-cubes mesh of the zero level set (legacy Open3D mesh with vertex colours in [0, 1])."""
         if self.grid.hashmap().size() == 0:
             return o3d.geometry.TriangleMesh()
-        mesh = self.grid.extract_triangle_mesh(weight_threshold=self.cfg.weight_threshold).to_legacy()
+        # Open3D keeps voxels with weight > threshold, and the weights are integer frame counts (uint16)
+        mesh = self.grid.extract_triangle_mesh(weight_threshold=self.cfg.min_weight - 0.5).to_legacy()
         return canonical_mesh(mesh)
 
     def surface_points(self) -> np.ndarray:
@@ -151,18 +152,28 @@ class TsdfMap:
 
 def canonical_mesh(mesh: o3d.geometry.TriangleMesh) -> o3d.geometry.TriangleMesh:
     """The same mesh with vertices sorted by position and triangles sorted, so that it does not depend on
-    the hash map's block order (a map restored from snapshots then gives the identical mesh)."""
+    the hash map's block order (a map restored from snapshots then gives the identical mesh).
+
+    Marching cubes emits a vertex once per block it touches, so one position can appear twice; those copies are
+    merged (the lowest colour kept), else their order would be the hash map's. Triangles left degenerate or
+    repeated by the merge are dropped."""
     v = np.asarray(mesh.vertices)
     if not len(v):
         return mesh
-    order = np.lexsort((v[:, 2], v[:, 1], v[:, 0]))
-    rank = np.empty_like(order)
-    rank[order] = np.arange(len(order))
-    tris = rank[np.asarray(mesh.triangles)]
-    tris = tris[np.lexsort((tris[:, 2], tris[:, 1], tris[:, 0]))]
-    out = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v[order]), o3d.utility.Vector3iVector(tris.astype(np.int32)))
+    colours = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else np.zeros_like(v)
+    order = np.lexsort((colours[:, 2], colours[:, 1], colours[:, 0], v[:, 2], v[:, 1], v[:, 0]))
+    sorted_v = v[order]
+    first = np.ones(len(order), bool)
+    first[1:] = np.any(sorted_v[1:] != sorted_v[:-1], axis=1)
+    group = np.cumsum(first) - 1  # merged index of each sorted vertex
+    new_index = np.empty(len(order), np.int64)
+    new_index[order] = group
+    tris = new_index[np.asarray(mesh.triangles)]
+    tris = tris[(tris[:, 0] != tris[:, 1]) & (tris[:, 1] != tris[:, 2]) & (tris[:, 0] != tris[:, 2])]
+    tris = np.unique(tris, axis=0)  # sorted rows
+    out = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(sorted_v[first]), o3d.utility.Vector3iVector(tris.astype(np.int32)))
     if mesh.has_vertex_colors():
-        out.vertex_colors = o3d.utility.Vector3dVector(np.asarray(mesh.vertex_colors)[order])
+        out.vertex_colors = o3d.utility.Vector3dVector(colours[order][first])
     return out
 
 

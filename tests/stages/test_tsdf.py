@@ -17,10 +17,33 @@ def _frames():
 
 
 def test_plane_mesh_lies_at_the_measured_depth():
-    m = update_tsdf(TsdfMap(TsdfConfig(voxel_size=0.05, block_count=500)), _frames()[:1] * 2)
+    m = update_tsdf(TsdfMap(TsdfConfig(voxel_size=0.05, block_count=500)), _frames()[:1])
     v = np.asarray(m.extract_mesh().vertices)
     assert len(v) > 100 and abs(v[:, 0].mean() - 2.0) < 0.03
     assert np.allclose(np.asarray(m.extract_mesh().vertex_colors).mean(axis=0), np.array([200, 60, 20]) / 255, atol=0.02)
+
+
+def test_a_surface_seen_in_one_frame_is_meshed_and_min_weight_counts_frames():
+    """Open3D meshes voxels with weight > threshold: a surface one frame saw (weight 1) must still be meshed."""
+    once = update_tsdf(TsdfMap(TsdfConfig(voxel_size=0.05, block_count=500)), _frames()[:1])
+    v = np.asarray(once.extract_mesh().vertices)
+    assert len(v) > 100 and abs(v[:, 0].mean() - 2.0) < 0.03
+    assert len(once.surface_points()) == len(v)
+    strict = update_tsdf(TsdfMap(TsdfConfig(voxel_size=0.05, block_count=500, min_weight=2)), _frames()[:1])
+    assert len(strict.extract_mesh().vertices) == 0
+    twice = update_tsdf(TsdfMap(TsdfConfig(voxel_size=0.05, block_count=500, min_weight=2)), _frames()[:1] * 2)
+    assert len(twice.extract_mesh().vertices) == len(v)
+
+
+def test_a_run_stored_with_weight_threshold_reads_back_with_the_same_voxels():
+    from scanfleet.configure import build_config, stored_config
+
+    data = build_config("smoke").to_dict()
+    del data["tsdf"]["min_weight"]
+    data["tsdf"]["weight_threshold"] = 1.0  # the old default: Open3D's weight > 1, i.e. two frames at least
+    assert stored_config(data).tsdf.min_weight == 2
+    data["tsdf"]["weight_threshold"] = 0.0
+    assert stored_config(data).tsdf.min_weight == 1
 
 
 def test_deltas_rebuild_the_full_map():
