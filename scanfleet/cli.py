@@ -302,7 +302,8 @@ def bench(preset: str = typer.Option("smoke", "--preset", help="bench preset: sm
           workers: Optional[int] = typer.Option(None, "--workers", help="local Dask workers"),
           scenes: Optional[List[str]] = typer.Option(None, "--scene", help="narrow the sweep to these scenes (repeatable)"),
           variants: Optional[List[str]] = typer.Option(None, "--variant", help="narrow the sweep to these variants (repeatable)"),
-          seeds: Optional[List[int]] = typer.Option(None, "--seed", help="seeds (repeatable)"),
+          seeds: Optional[List[str]] = typer.Option(None, "--seed", help="seeds: an integer or an inclusive range A..B "
+                                                                           "(repeatable: --seed 0..4, --seed 0 --seed 3)"),
           results: Optional[Path] = typer.Option(Path("bench/results"), "--results",
                                                  help="keep each finished run's row here; skip the cells already here"),
           oracle: bool = typer.Option(False, "--oracle", help="also run each layout's exhaustive capture (the ceiling)"),
@@ -313,9 +314,10 @@ def bench(preset: str = typer.Option("smoke", "--preset", help="bench preset: sm
     """Run scenes x variants x seeds as one Prefect flow on Dask and write the paper's tables and plots."""
     _setup_logging(False)
     try:
-        from scanfleet.config import parse_set_options
+        from scanfleet.config import parse_seeds, parse_set_options
         from scanfleet.flows.bench import report_from_results, run_bench
 
+        seeds = parse_seeds(seeds) if seeds else None
         if from_results:
             if set_:
                 raise ConfigError("--from-results reads the kept cells as they are; --set has nothing to change there")

@@ -1473,6 +1473,22 @@ def parse_set_options(items: list[str]) -> dict[str, str]:
     return result
 
 
+def parse_seeds(items: list[str]) -> list[int]:
+    """Parse repeated `--seed` values, each an integer or an inclusive range `A..B`, into sorted distinct seeds."""
+    seeds: set[int] = set()
+    for item in items:
+        text = str(item).strip()
+        first, sep, last = text.partition("..")
+        try:
+            low, high = (int(first), int(last)) if sep else (int(text), int(text))
+        except ValueError:
+            raise ConfigError(f"--seed {item!r}: expected an integer or an inclusive range such as 0..4") from None
+        if low > high:
+            raise ConfigError(f"--seed {item!r}: the range is empty; write the lower seed first, for example {high}..{low}")
+        seeds.update(range(low, high + 1))
+    return sorted(seeds)
+
+
 def _flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     flat: dict[str, Any] = {}
     for key, value in data.items():

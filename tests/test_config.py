@@ -2,7 +2,7 @@ import json
 
 import pytest
 
-from scanfleet.config import PRESETS, RunConfig, apply_overrides, config_from_dict, parse_set_options
+from scanfleet.config import PRESETS, RunConfig, apply_overrides, config_from_dict, parse_seeds, parse_set_options
 from scanfleet.configure import build_config
 from scanfleet.errors import ConfigError
 
@@ -41,6 +41,16 @@ def test_set_option_parsing():
     assert parse_set_options(["a.b=1", "c=x=y"]) == {"a.b": "1", "c": "x=y"}
     with pytest.raises(ConfigError, match="section.key=value"):
         parse_set_options(["novalue"])
+
+
+def test_seed_parsing_takes_integers_and_inclusive_ranges():
+    assert parse_seeds(["0..4"]) == [0, 1, 2, 3, 4]
+    assert parse_seeds(["3", "0..1", "1"]) == [0, 1, 3]
+    assert parse_seeds([" 7 "]) == [7]
+    with pytest.raises(ConfigError, match="integer or an inclusive range"):
+        parse_seeds(["0-4"])
+    with pytest.raises(ConfigError, match="lower seed first"):
+        parse_seeds(["4..0"])
 
 
 def test_unknown_preset():

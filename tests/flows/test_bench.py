@@ -375,3 +375,24 @@ def test_a_report_from_the_kept_cells_alone_takes_the_newest_cell_of_each_seed(t
     assert v6_v1["n_pairs"] == 5
     np.testing.assert_allclose(v6_v1["psnr_db_diff"], -1.49, atol=0.01)  # bench/RESULTS.md, the smoke sweep
     assert "Paired differences" in Path(report["summary_md"]).read_text()
+
+
+def test_the_bench_command_takes_a_seed_range(tmp_path):
+    """`scanfleet bench --seed 0..4` is seeds 0-4 (the form bench/RESULTS.md writes); a reversed range is a clear error."""
+    import shutil
+
+    from typer.testing import CliRunner
+
+    from scanfleet.cli import app
+
+    kept = Path(__file__).resolve().parents[2] / "bench" / "results" / "studio"
+    results = tmp_path / "results"
+    shutil.copytree(kept, results / "studio")
+    common = ["bench", "--preset", "smoke", "--scene", "studio", "--variant", "V1", "--variant", "V6", "--from-results",
+              "--results", str(results), "--out", str(tmp_path / "runs")]
+    result = CliRunner().invoke(app, [*common, "--seed", "0..4"])
+    assert result.exit_code == 0, result.output
+    paired = pd.read_csv(tmp_path / "runs" / "bench_smoke-from-results" / "paired.csv")
+    assert paired[(paired["reference"] == "V1") & (paired["method"] == "V6")].iloc[0]["n_pairs"] == 5
+    reversed_range = CliRunner().invoke(app, [*common, "--seed", "4..0"])
+    assert reversed_range.exit_code != 0 and "lower seed first" in reversed_range.output
