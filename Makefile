@@ -43,7 +43,7 @@ setup: $(STAMP) $(NATIVE_STAMP)
 
 # make run's method is the best one measured on its scene (bench/RESULTS.md: five paired seeds of apartment, V1 ahead
 # of the full method V6 by 0.9 dB PSNR and 0.03 recall on average, within the intervals); `--variant V6` is the paper's
-VARIANT ?= V1
+VARIANT ?= V6-EXPLORE-FIRST
 run: $(STAMP) $(NATIVE_STAMP)
 	$(VENV)/bin/scanfleet run --scene apartment --robots 4 --variant $(VARIANT)
 
