@@ -41,8 +41,9 @@ $(NATIVE_STAMP): $(STAMP) $(NATIVE_SRC)
 
 setup: $(STAMP) $(NATIVE_STAMP)
 
-# make run's method is the best one measured on its scene (bench/RESULTS.md: five paired seeds of apartment, V1 ahead
-# of the full method V6 by 0.9 dB PSNR and 0.03 recall on average, within the intervals); `--variant V6` is the paper's
+# make run's method is the best one measured on its scene (bench/RESULTS.md, after the meshing fix: five paired seeds
+# of apartment, V6-EXPLORE-FIRST 27.31 dB and 0.932 recall, V1 26.76 and 0.907, V6 26.05 and 0.882); `VARIANT=V6` is the
+# paper's full method, `VARIANT=V1` the frontier swarm.
 VARIANT ?= V6-EXPLORE-FIRST
 run: $(STAMP) $(NATIVE_STAMP)
 	$(VENV)/bin/scanfleet run --scene apartment --robots 4 --variant $(VARIANT)
