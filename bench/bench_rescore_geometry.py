@@ -22,8 +22,10 @@ from pathlib import Path
 
 from scanfleet.configure import stored_config
 from scanfleet.datasets.scenes import load_scene
+from scanfleet.errors import StoreError
 from scanfleet.evaluation.geometry import geometry_against_scene, scene_surfaces
 from scanfleet.metrics import metrics_dict, metrics_table
+from scanfleet.run.context import stored_tsdf_deltas
 from scanfleet.stages.tsdf import TsdfMap
 from scanfleet.store import RunStore
 
@@ -41,12 +43,10 @@ def rescore_run(run_dir: Path, min_weight: int) -> dict:
     if not config.scene:
         raise SystemExit(f"{run_dir}: the run has no ground-truth scene to score against")
     store = RunStore(run_dir.parent, run_dir.name)
-    deltas = []
-    for it in range(int(manifest.get("iterations_done", 0))):
-        fused = store.outputs(it, "update_tsdf")
-        if fused is None:
-            raise SystemExit(f"{run_dir}: iteration {it} has no stored update_tsdf; resume the run first")
-        deltas.append(fused.table("tsdf_voxels"))
+    try:
+        deltas = list(stored_tsdf_deltas(store, int(manifest.get("iterations_done", 0)), f"cannot rescore {run_dir}"))
+    except StoreError as exc:
+        raise SystemExit(str(exc)) from None
     scene = load_scene(config.scene, seed=config.seed)
     surfaces = scene_surfaces(scene, config)
     row = {"run_id": run_dir.name, "scene": config.scene, "variant": config.variant, "seed": config.seed,

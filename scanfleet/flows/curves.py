@@ -58,6 +58,7 @@ def quality_curve(out_dir: str | Path, run_id: str, every_views: int = 100, with
     from scanfleet.errors import StoreError
     from scanfleet.evaluation.geometry import geometry_against_scene, scene_surfaces
     from scanfleet.metrics import metrics_dict, metrics_table
+    from scanfleet.run.context import stored_tsdf_deltas
     from scanfleet.run.perception import gaussians_from_table
     from scanfleet.stages.tsdf import TsdfMap
     from scanfleet.store import RunStore
@@ -87,11 +88,9 @@ def quality_curve(out_dir: str | Path, run_id: str, every_views: int = 100, with
     held_out = _held_out(scene, config) if with_psnr and config.gaussians.enabled else None
     tsdf = TsdfMap(config.tsdf)
     rows = {c: [] for c in CURVE_COLUMNS}
-    for it in tqdm(range(iterations), desc=f"curve {run_id}", unit="iter", disable=not progress):
-        fused = store.outputs(it, "update_tsdf")
-        if fused is None:
-            raise StoreError(f"run {run_id}: iteration {it} has no stored update_tsdf; cannot rebuild its curve")
-        tsdf.apply_table(fused.table("tsdf_voxels"))
+    deltas = stored_tsdf_deltas(store, iterations, f"cannot rebuild the quality curve of run {run_id}")
+    for it, delta in tqdm(enumerate(deltas), total=iterations, desc=f"curve {run_id}", unit="iter", disable=not progress):
+        tsdf.apply_table(delta)
         if it not in chosen:
             continue
         m = metrics_dict(metrics_table(geometry_against_scene(tsdf.extract_mesh(), scene, config, surfaces)))

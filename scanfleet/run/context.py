@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Protocol
+from typing import Any, Callable, Iterator, Protocol
 
 import numpy as np
 import pyarrow as pa
@@ -121,15 +121,20 @@ def _map_cap(ctx: RunContext) -> int | None:
     return int(ctx.config.limits.max_map_mb * 2**20) or None
 
 
+def stored_tsdf_deltas(store: RunStore, iterations: int, purpose: str) -> Iterator[pa.Table]:
+    """Each stored iteration's TSDF delta (update_tsdf's tsdf_voxels) for iterations 0..iterations-1, in order;
+    StoreError naming `purpose` where one is missing."""
+    for it in range(iterations):
+        out = store.outputs(it, "update_tsdf")
+        if out is None:
+            raise StoreError(f"{purpose}: iteration {it} has no completed update_tsdf; resume the run")
+        yield out.table("tsdf_voxels")
+
+
 def restore_maps(ctx: RunContext, maps: MapState, last_iteration: int) -> None:
     """Rebuild the in-memory maps from the stored snapshots of iterations 0..last_iteration."""
     fresh = new_maps(ctx)
-    deltas = []
-    for it in range(last_iteration + 1):
-        out = ctx.store.outputs(it, "update_tsdf")
-        if out is None:
-            raise StoreError(f"cannot restore the maps: iteration {it} has no completed update_tsdf; resume the run")
-        deltas.append(out.table("tsdf_voxels"))
+    deltas = list(stored_tsdf_deltas(ctx.store, last_iteration + 1, "cannot restore the maps"))
     maps.tsdf = TsdfMap.from_tables(deltas, ctx.config.tsdf, max_map_bytes=_map_cap(ctx)) if deltas else fresh.tsdf
     if last_iteration >= 0:
         last = ctx.store.outputs(last_iteration, "update_tsdf")
