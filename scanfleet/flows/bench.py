@@ -14,10 +14,11 @@ After the runs, `<out>/bench_<name>/` gets (`scanfleet.flows.bench_report` write
 
 - `runs.csv`: one row per run (metrics, per-iteration mean T_task/T_colla/T_sr, equal-view values, status);
 - `summary.csv`: per scene and method, mean, standard deviation and 95 % t-interval over seeds of every metric;
-- `paired.csv`: per scene, each method's paired difference against V1 and against V6 (same seeds), with intervals;
+- `paired.csv`: per scene, each method's paired difference against V1, V6 and V6-EXPLORE-FIRST (those in the sweep;
+  same seeds), with intervals;
 - `summary.md`: the paper's two tables for our scenes (Table I, the ablation with quality and
   efficiency side by side, V1-V6; Table II, the comparison with the re-implemented baselines ACAMS and
-  MS3DSR and V6, rows for the methods in the sweep) on the observable ground truth, quality at equal view
+  MS3DSR, V6 and V6-EXPLORE-FIRST, rows for the methods in the sweep) on the observable ground truth, quality at equal view
   counts, paired differences, with what made them;
 - `quality_vs_views.parquet` / `.png` (each run's curve; mean and interval per method),
   `coverage_vs_views.png`, `psnr_vs_budget.png` (several budgets only) and `trajectories_<scene>.png`;

@@ -30,11 +30,15 @@ from scanfleet.store import RunStore, atomic_write_bytes, atomic_write_json
 
 log = logging.getLogger(__name__)
 
-COMPARISON_METHODS: tuple[str, ...] = ("ACAMS", "MS3DSR", "V6")
-"""Rows of Table II (the comparison with existing planners), the paper's order; V6 is 'ours'. ACAMS and MS3DSR are
-our re-implementations of the two baselines (`scanfleet.stages.acams`, `scanfleet.stages.ms3dsr`)."""
-REFERENCE_METHODS: tuple[str, ...] = ("V1", "V6")
-"""Methods every other one is compared with, seed by seed (paired differences)."""
+COMPARISON_METHODS: tuple[str, ...] = ("ACAMS", "MS3DSR", "V6", "V6-EXPLORE-FIRST")
+"""Rows of Table II (the comparison with existing planners), the paper's order; V6 is 'ours', and V6-EXPLORE-FIRST
+(what `make run` runs) gets its row when it is in the sweep. ACAMS and MS3DSR are our re-implementations of the two
+baselines (`scanfleet.stages.acams`, `scanfleet.stages.ms3dsr`)."""
+OPTIONAL_COMPARISON_METHODS: tuple[str, ...] = ("V6-EXPLORE-FIRST",)
+"""Table II rows shown only when present: a sweep without them is not missing a row of the paper's table."""
+REFERENCE_METHODS: tuple[str, ...] = ("V1", "V6", "V6-EXPLORE-FIRST")
+"""Methods every other one is compared with, seed by seed (paired differences), when they are in the sweep: the
+frontier swarm, the paper's full method and `make run`'s method."""
 
 
 def variant_description(name: str) -> str:
@@ -410,6 +414,10 @@ def _ceiling_table(summary: pd.DataFrame) -> str | None:
     return _markdown_table(["Method", "seeds"] + [h for _, h, _ in columns], rows)
 
 
+def _comparison_label(method: str) -> str:
+    return {"V6": "Ours (V6)", "V6-EXPLORE-FIRST": "Ours, exploration first (V6-EXPLORE-FIRST)"}.get(method, method)
+
+
 def _paired_table(paired: pd.DataFrame, scene: str, reference: str) -> str | None:
     part = paired[(paired["scene"] == scene) & (paired["reference"] == reference)] if len(paired) else paired
     if part.empty:
@@ -449,7 +457,7 @@ def summary_markdown(name: str, sweep: dict[str, Any], summary: pd.DataFrame, pe
                      failures: dict[str, str], plots: list[str], provenance: dict[str, Any],
                      paired: pd.DataFrame | None = None, equal_views: dict[str, int] | None = None) -> str:
     """summary.md: what was run, Table I (ablation) and Table II (comparison) per scene, equal-view comparison,
-    paired differences against V1 and V6, notes, plots."""
+    paired differences against V1, V6 and V6-EXPLORE-FIRST, notes, plots."""
     scenes = list(dict.fromkeys(per_run["scene"])) if len(per_run) else []
     complete = int((per_run["status"] == "complete").sum()) if len(per_run) else 0
     overrides = ", ".join(f"`{k}={v}`" for k, v in sweep.get("overrides", {}).items()) or "none"
@@ -487,13 +495,13 @@ def summary_markdown(name: str, sweep: dict[str, Any], summary: pd.DataFrame, pe
                   ""]
     lines += ["## Table II: comparison with existing planners", ""]
     present = [m for m in COMPARISON_METHODS if len(summary) and (summary["method"] == m).any()]
-    missing = [m for m in COMPARISON_METHODS if m not in present]
+    missing = [m for m in COMPARISON_METHODS if m not in present and m not in OPTIONAL_COMPARISON_METHODS]
     if present:
         for scene in scenes:
             part = summary[(summary["scene"] == scene) & summary["method"].isin(present)]
             if len(part):
                 lines += [f"### {scene}", "", _metric_table(part, comparison, ("quality", "efficiency"),
-                                                            lambda m: "Ours (V6)" if m == "V6" else m), ""]
+                                                            _comparison_label), ""]
     if missing:
         lines += [f"No row for {', '.join(missing)}: not in this sweep.", ""]
     equal_parts = []

@@ -116,7 +116,15 @@ def test_aggregate_takes_mean_and_spread_over_seeds_and_markdown_shows_both():
     table_two = table_two.split("\n## ")[0]
     assert "| V1 |" in table_one and "| V6 |" in table_one and "ACAMS" not in table_one and "MS3DSR" not in table_one
     assert "| ACAMS |" in table_two and "| MS3DSR |" in table_two and "| Ours (V6) |" in table_two
-    assert "No row for" not in table_two
+    assert "No row for" not in table_two and "EXPLORE-FIRST" not in table_two  # an optional row, absent from the sweep
+    # make run's method gets its own Table II row, and the baselines are paired against it
+    first = pd.DataFrame([{**row, "method": "V6-EXPLORE-FIRST", "run_id": f"ef-{row['seed']}"} for row in rows[:3]])
+    with_first = pd.concat([every, first], ignore_index=True)
+    text = bench.summary_markdown("t", {"seeds": [0, 1, 2, 3], "preset": "smoke", "n_workers": 2}, aggregate(with_first),
+                                  with_first, {}, [], {"commit": "abc"}, bench.paired_differences(with_first))
+    table_two = text.split("## Table II")[1].split("\n## ")[0]
+    assert "| Ours, exploration first (V6-EXPLORE-FIRST) |" in table_two and "| Ours (V6) |" in table_two
+    assert "against V6-EXPLORE-FIRST" in text
 
 
 def test_paired_differences_pair_seeds_and_give_t_intervals():
@@ -136,6 +144,12 @@ def test_paired_differences_pair_seeds_and_give_t_intervals():
     text = bench.summary_markdown("t", {"seeds": list(range(5)), "preset": "smoke", "n_workers": 2},
                                   bench.aggregate(pd.DataFrame(rows)), pd.DataFrame(rows), {}, [], {"commit": "abc"}, paired)
     assert "### s: against V1" in text and "| V6 | 5 | 1.10 ± " in text
+    # make run's method is a reference when it ran, and no reference is invented when it did not
+    assert set(paired["reference"]) == {"V1", "V6"}
+    first = [{**row, "method": "V6-EXPLORE-FIRST", "psnr_db": row["psnr_db"] + 0.25} for row in rows if row["method"] == "V6"]
+    paired = bench.paired_differences(pd.DataFrame(rows + first))
+    v6 = paired[(paired["reference"] == "V6-EXPLORE-FIRST") & (paired["method"] == "V6")].iloc[0]
+    assert v6["n_pairs"] == 5 and v6["psnr_db_diff"] == pytest.approx(-0.25)
 
 
 def test_a_metric_that_does_not_apply_is_n_a_with_the_reason():
