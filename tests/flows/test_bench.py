@@ -410,3 +410,18 @@ def test_the_bench_command_takes_a_seed_range(tmp_path):
     assert paired[(paired["reference"] == "V1") & (paired["method"] == "V6")].iloc[0]["n_pairs"] == 5
     reversed_range = CliRunner().invoke(app, [*common, "--seed", "4..0"])
     assert reversed_range.exit_code != 0 and "lower seed first" in reversed_range.output
+
+
+def test_compare_cells_pairs_a_tuning_sweeps_cells_with_the_default_ones(tmp_path):
+    """bench/compare_cells.py on the committed cells: ACAMS with min_incompleteness 0.3 against its default on studio
+    (bench/RESULTS.md quotes these figures); an empty folder is a clear error."""
+    repo = Path(__file__).resolve().parents[2]
+    script = repo / "bench" / "compare_cells.py"
+    tuned = repo / "bench" / "results_tuning" / "acams_min_incompleteness_0.3" / "studio" / "ACAMS"
+    done = subprocess.run([sys.executable, str(script), str(repo / "bench" / "results" / "studio" / "ACAMS"), str(tuned),
+                           "--since", "2026-12-18T13:00"], capture_output=True, text=True, cwd=repo, check=True)
+    assert "seeds [0, 1, 2, 3, 4]" in done.stdout
+    assert "| refined PSNR (dB) | 28.35 ± 0.84 | +0.27 ± 0.81 |" in done.stdout
+    assert "| recall | 0.960 ± 0.009 | +0.002 ± 0.007 |" in done.stdout
+    failed = subprocess.run([sys.executable, str(script), str(tmp_path), str(tuned)], capture_output=True, text=True, cwd=repo)
+    assert failed.returncode != 0 and "no results cell in" in failed.stderr
