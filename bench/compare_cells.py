@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from scanfleet.flows.bench_report import t_interval
+from scanfleet.flows.bench_report import folder_cells, newest_complete_cells, t_interval
 
 METRICS = (("psnr_db", "refined PSNR (dB)", 2), ("recall_observable", "recall", 3),
            ("completion_observable_cm", "completion (cm)", 2), ("recall_observable_auc", "recall AUC", 3),
@@ -26,15 +26,13 @@ METRICS = (("psnr_db", "refined PSNR (dB)", 2), ("recall_observable", "recall", 
 
 def newest_cells(folder: Path, since: str = "") -> pd.DataFrame:
     """One row per seed: the newest complete cell in folder finished at or after `since` (ISO time, '' for any)."""
-    rows = [pd.read_csv(path, nrows=1).iloc[0] for path in sorted(folder.glob("*.csv")) if not path.name.endswith(".curve.csv")]
-    frame = pd.DataFrame(rows)
-    if frame.empty:
+    cells = folder_cells(folder)
+    if cells.empty:
         raise SystemExit(f"no results cell in {folder}: give a folder `scanfleet bench` kept cells in (<results>/<scene>/<method>)")
-    frame = frame[frame.get("status", "complete").astype(str) == "complete"]
-    frame = frame[frame["finished_at"].astype(str) >= since]
-    if frame.empty:
+    newest = newest_complete_cells(cells[cells["finished_at"].astype(str) >= since])
+    if newest.empty:
         raise SystemExit(f"no complete cell in {folder} finished at or after {since!r}")
-    return frame.sort_values("finished_at").groupby("seed").last()
+    return newest
 
 
 def main() -> None:

@@ -19,24 +19,19 @@ from pathlib import Path
 
 import pandas as pd
 
-from scanfleet.flows.bench_report import t_interval
+from scanfleet.flows.bench_report import folder_cells, newest_complete_cells, t_interval
 
 
 def cell_values(results: Path, scene: str, method: str) -> pd.DataFrame:
     """seed, psnr_db, psnr_online_db of the newest complete cell per seed of one method."""
-    rows = []
-    for path in sorted((results / scene / method).glob("*.csv")):
-        if path.name.endswith(".curve.csv"):
-            continue
-        row = pd.read_csv(path, nrows=1).iloc[0]
-        # a cell without psnr_online_db was made before the refine_gaussians stage: its psnr_db is the online map's
-        if str(row.get("status", "complete")) == "complete" and pd.notna(row.get("psnr_online_db")):
-            rows.append({"seed": int(row["seed"]), "finished_at": str(row.get("finished_at", "")),
-                         "psnr_db": float(row["psnr_db"]), "psnr_online_db": float(row["psnr_online_db"])})
-    frame = pd.DataFrame(rows)
-    if frame.empty:
+    cells = folder_cells(results / scene / method)
+    # a cell without psnr_online_db was made before the refine_gaussians stage: its psnr_db is the online map's
+    if "psnr_online_db" in cells:
+        cells = cells[cells["psnr_online_db"].notna()]
+    newest = newest_complete_cells(cells) if "psnr_online_db" in cells else cells.iloc[0:0]
+    if newest.empty:
         raise SystemExit(f"no complete results cell with a refined PSNR in {results / scene / method}")
-    return frame.sort_values("finished_at").groupby("seed").last().reset_index()[["seed", "psnr_db", "psnr_online_db"]]
+    return newest.reset_index()[["seed", "psnr_db", "psnr_online_db"]].astype({"seed": int, "psnr_db": float, "psnr_online_db": float})
 
 
 def main() -> None:

@@ -49,7 +49,8 @@ from scanfleet.config import config_from_dict
 from scanfleet.configure import build_config
 from scanfleet.errors import ConfigError, InputError, ScanfleetError
 from scanfleet.flows.bench_report import (COMPARISON_KEYS, COMPARISON_METHODS, EXTRA_METRICS,  # noqa: F401
-                                          METRIC_COLUMNS, MetricColumn, aggregate, cell_path, curve_every_views,
+                                          METRIC_COLUMNS, MetricColumn, aggregate, cell_path, complete_cells,
+                                          curve_every_views, folder_cells, newest_complete_cells,
                                           not_applicable_reason, paired_differences, read_cell, read_run_row,
                                           run_status, run_table, summary_markdown, t_interval, variant_description,
                                           write_bench_report, write_cell)
@@ -322,24 +323,21 @@ def kept_cell_runs(results_dir: str | Path, scenes: list[str], variants: list[st
     runs, notes = [], []
     for scene in scenes:
         for variant in (_canonical_variant(v) for v in variants):
-            folder = Path(results_dir) / scene / variant
-            cells: dict[int, list[tuple[str, str]]] = {}  # seed -> (finished_at, run id)
-            for path in sorted(folder.glob("*.csv")) if folder.is_dir() else []:
-                if path.name.endswith(".curve.csv") or f"-{preset}-" not in path.stem:
-                    continue
-                row = pd.read_csv(path, nrows=1).iloc[0]
-                seed = int(row["seed"])
-                if str(row.get("status", "complete")) == "complete" and (seeds is None or seed in seeds):
-                    cells.setdefault(seed, []).append((str(row.get("finished_at", "")), path.stem))
-            best = {seed: max(found) for seed, found in cells.items()}
-            older = {seed: [stem for _, stem in sorted(found)[:-1]] for seed, found in cells.items() if len(found) > 1}
-            for seed in sorted(best):
-                config = build_config(preset, overrides={"scene": scene, "seed": seed, **variant_overrides(variant),
+            cells = folder_cells(Path(results_dir) / scene / variant)
+            if cells.empty:
+                continue
+            cells = cells[cells["run_id"].str.contains(f"-{preset}-", regex=False)]
+            if seeds is not None:
+                cells = cells[cells["seed"].isin(list(seeds))]
+            complete = complete_cells(cells)
+            for seed, best in newest_complete_cells(cells).iterrows():
+                config = build_config(preset, overrides={"scene": scene, "seed": int(seed), **variant_overrides(variant),
                                                          **(scene_overrides or {}).get(scene, {}), **(overrides or {})})
-                runs.append(SweepRun(scene, variant, seed, config.to_dict(), best[seed][1]))
-                if seed in older:
-                    notes.append(f"{scene} {variant} seed {seed}: the newest cell {best[seed][1]} replaces "
-                                 f"{', '.join(sorted(older[seed]))}")
+                runs.append(SweepRun(scene, variant, int(seed), config.to_dict(), best["run_id"]))
+                older = complete[(complete["seed"] == seed) & (complete["run_id"] != best["run_id"])]["run_id"]
+                if len(older):
+                    notes.append(f"{scene} {variant} seed {seed}: the newest cell {best['run_id']} replaces "
+                                 f"{', '.join(sorted(older))}")
     return runs, notes
 
 

@@ -120,6 +120,30 @@ def read_cell(results_dir: str | Path | None, run) -> tuple[dict[str, Any], pd.D
     return row, curve
 
 
+def folder_cells(folder: str | Path) -> pd.DataFrame:
+    """The row of every results cell in one <results>/<scene>/<method> folder, with its file's stem as 'run_id'
+    (complete or not, any preset); empty when the folder has none."""
+    paths = sorted(Path(folder).glob("*.csv")) if Path(folder).is_dir() else []
+    rows = [{**pd.read_csv(path, nrows=1).iloc[0].to_dict(), "run_id": path.stem}
+            for path in paths if not path.name.endswith(".curve.csv")]
+    return pd.DataFrame(rows)
+
+
+def complete_cells(cells: pd.DataFrame) -> pd.DataFrame:
+    """Of folder_cells' rows, the complete ones, oldest first (by finished_at, then run id)."""
+    if cells.empty:
+        return cells
+    status = cells["status"].astype(str) if "status" in cells else pd.Series("complete", index=cells.index)
+    complete = cells[status == "complete"].assign(finished_at=lambda t: t["finished_at"].fillna("").astype(str))
+    return complete.sort_values(["finished_at", "run_id"])
+
+
+def newest_complete_cells(cells: pd.DataFrame) -> pd.DataFrame:
+    """Of folder_cells' rows, the newest complete one per seed, indexed by seed."""
+    complete = complete_cells(cells)
+    return complete.groupby("seed").last() if len(complete) else complete
+
+
 def write_cell(results_dir: str | Path, run, row: dict[str, Any], curve: pd.DataFrame | None) -> Path:
     """Keep a complete run's row (and curve) as its results cell."""
     path = cell_path(results_dir, run.scene, run.variant, run.run_id)
