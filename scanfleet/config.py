@@ -79,6 +79,10 @@ class RobotConfig:
         _require(-90 <= self.pitch_min_deg <= self.pitch_max_deg <= 90, "robot pitch limits must satisfy -90 <= pitch_min_deg <= pitch_max_deg <= 90")
 
 
+START_LAYOUTS = ("spread", "together")
+"""capture.start_layout values (scanfleet.datasets.scenes.scene.Scene.start_poses)."""
+
+
 @dataclass(frozen=True)
 class CaptureConfig:
     """Where frames come from and how they are grouped into iterations."""
@@ -87,6 +91,11 @@ class CaptureConfig:
     """'planner' (autonomous: the planner's next views, rendered by the simulator), 'sweep' (a scripted
     sweep the simulator makes from the scene's floor plan), 'trajectory' (a pose file) or 'replay'
     (recorded frames, see the replay section)."""
+    start_layout: str = "spread"
+    """Where the robots of an autonomous capture start: 'spread' over the reachable floor (farthest-point sampling,
+    each robot in its own part of the scene) or 'together' (side by side around the widest open spot, as a fleet
+    leaving one base). With 'spread' on a large scene the robots' known free space can stay disconnected for the
+    whole budget, and the clustering then never has a choice (bench/bench_shared_parts.py)."""
     initial_spin_views: int = 4
     """Views each robot takes at its start pose, turning in place, before the planner takes over; 4 views of the
     90 degree camera make a full turn, so a robot knows the space around itself (one view left robots in a
@@ -109,6 +118,8 @@ class CaptureConfig:
     def validate(self) -> None:
         _require(self.source in ("planner", "sweep", "trajectory", "replay"),
                  f"capture.source must be 'planner', 'sweep', 'trajectory' or 'replay', not {self.source!r}")
+        _require(self.start_layout in START_LAYOUTS,
+                 f"capture.start_layout must be one of {', '.join(START_LAYOUTS)}, not {self.start_layout!r}")
         _require(self.initial_spin_views >= 1, "capture.initial_spin_views must be at least 1")
         _require(self.source != "trajectory" or bool(self.trajectory), "capture.source='trajectory' needs capture.trajectory=FILE (or --trajectory FILE)")
         _require(self.views_per_iteration >= 1, "capture.views_per_iteration must be at least 1")
@@ -1309,7 +1320,7 @@ class RunConfig:
 
 # Fields added after results cells were kept (bench/results/), with their defaults: a config holding one of them at its
 # default gets the run id it had before the field existed (`run_id_dict`), so a sweep continues from its kept cells.
-DIGEST_NEUTRAL_DEFAULTS: dict[str, Any] = {"modes.share": "tasks"}
+DIGEST_NEUTRAL_DEFAULTS: dict[str, Any] = {"modes.share": "tasks", "capture.start_layout": "spread"}
 
 
 def run_id_dict(config: "RunConfig") -> dict[str, Any]:

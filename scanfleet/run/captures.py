@@ -248,7 +248,8 @@ def scripted_capture(config: RunConfig):
 def planner_capture(config: RunConfig):
     """The autonomous capture: robots start at the scene's start poses (validated) and follow the planner."""
     scene = load_scene(config.scene, seed=config.seed, mesh_options=config.scene_import, encode=embed_texts)
-    starts = start_viewpoints(scene.start_poses(config.robots, config.robot.footprint_radius), config.robot, scene.floor_z)
+    starts = start_viewpoints(scene.start_poses(config.robots, config.robot.footprint_radius, config.capture.start_layout),
+                             config.robot, scene.floor_z)
     lo, hi = scene.bounds
     validate_start_poses(starts, lo, hi, config.robot, FreeSpaceOracle(scene).is_free, scene.floor_z)
     return PlannerCapture(SimulatorSource(scene, config.sensor, config.seed), scene, starts, config.capture.initial_spin_views)

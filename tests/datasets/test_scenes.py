@@ -159,6 +159,26 @@ def test_start_poses_are_spread_and_free(studio):
     np.testing.assert_array_equal(poses, studio.start_poses(4))
 
 
+def test_start_poses_together_stand_side_by_side_on_free_floor(studio):
+    """'together': a fleet leaving one base, each robot at least TOGETHER_SPACING from the others and near the first."""
+    from scanfleet.datasets.scenes.scene import TOGETHER_SPACING
+
+    spread, together = studio.start_poses(4), studio.start_poses(4, layout="together")
+    np.testing.assert_array_equal(together[0], spread[0])  # both start from the widest open spot
+    walk, origin = studio.traversable_map(0.05)
+    for x, y, _ in together:
+        assert walk[int((x - origin[0]) / 0.05), int((y - origin[1]) / 0.05)]
+    d = np.linalg.norm(together[:, None, :2] - together[None, :, :2], axis=2)
+    assert d[np.triu_indices(4, 1)].min() >= TOGETHER_SPACING - 1e-9
+    assert d[0].max() <= 2.5  # next to the first robot, not across the scene
+    spread_d = np.linalg.norm(spread[:, None, :2] - spread[None, :, :2], axis=2)
+    assert d.max() < spread_d.max()
+    with pytest.raises(InputError, match="start layout"):
+        studio.start_poses(2, layout="circle")
+    with pytest.raises(ScanfleetError, match="start spots"):
+        box_room(2.0, 2.0).start_poses(12, layout="together")
+
+
 def test_sample_surface_points_uniform_by_area(studio):
     pts, faces = studio.sample_surface_points(20000, seed=0, return_faces=True)
     assert pts.shape == (20000, 3)

@@ -24,6 +24,7 @@ DOOR_WIDTH = 0.9  # m
 DOOR_HEIGHT = 2.0  # m
 ROBOT_RADIUS = 0.2  # m, ground robots
 ROBOT_HEIGHT = 1.2  # m, the body a ground robot sweeps (camera at 1.0 m)
+TOGETHER_SPACING = 1.0  # m between start spots of capture.start_layout "together": room to turn and spin in place
 DEFAULT_TEXEL_SIZE = 0.04  # m, the texture grid and tessellation step
 MIN_ROOM_SIDE = 2.0  # m, centre line to centre line
 
@@ -274,10 +275,13 @@ class Scene:
         free = self.free_space_mask(origin, resolution, (shape[0], shape[1], nz)).all(axis=2)
         return _erode(free, robot_radius / resolution), origin[:2].copy()
 
-    def start_poses(self, n_robots: int, robot_radius: float = ROBOT_RADIUS) -> np.ndarray:
-        """(n, 3) start poses (x, y, yaw) in reachable free space, spread by farthest-point sampling."""
+    def start_poses(self, n_robots: int, robot_radius: float = ROBOT_RADIUS, layout: str = "spread") -> np.ndarray:
+        """(n, 3) start poses (x, y, yaw) in reachable free space: 'spread' by farthest-point sampling from the widest
+        open spot, or 'together' at that spot and the nearest spots TOGETHER_SPACING m apart, facing outwards."""
         if n_robots < 0:
             raise InputError(f"n_robots must be >= 0, got {n_robots}")
+        if layout not in ("spread", "together"):
+            raise InputError(f"start layout must be 'spread' or 'together', not {layout!r}")
         res = 0.05
         walk, origin = self.traversable_map(res, robot_radius)
         walk = _largest_component(walk)
@@ -290,6 +294,8 @@ class Scene:
         xy = origin + (cand + 0.5) * res
         chosen = [int(np.argmax(clearance[cand[:, 0], cand[:, 1]]))]
         dist = np.linalg.norm(xy - xy[chosen[0]], axis=1)
+        if layout == "together":
+            return self._together_poses(xy, chosen[0], dist, n_robots, robot_radius)
         for _ in range(1, n_robots):
             chosen.append(int(np.argmax(dist)))
             dist = np.minimum(dist, np.linalg.norm(xy - xy[chosen[-1]], axis=1))
@@ -297,6 +303,25 @@ class Scene:
         for r, k in enumerate(chosen[:n_robots]):
             target = self._room_center_at(xy[k])
             d = target - xy[k]
+            poses[r] = (*xy[k], math.atan2(d[1], d[0]) if np.hypot(*d) > 0.3 else 0.0)
+        return poses
+
+    def _together_poses(self, xy: np.ndarray, anchor: int, dist: np.ndarray, n_robots: int, robot_radius: float) -> np.ndarray:
+        """Robots side by side: the anchor spot, then greedily the nearest candidate spots at least TOGETHER_SPACING m
+        (and two footprints) from every robot placed; each faces away from the anchor (the anchor robot: its room's centre)."""
+        spacing = max(TOGETHER_SPACING, 2.0 * robot_radius + 0.1)
+        chosen, order = [anchor], np.argsort(dist, kind="stable")
+        for k in order:
+            if len(chosen) >= n_robots:
+                break
+            if np.min(np.linalg.norm(xy[chosen] - xy[k], axis=1)) >= spacing:
+                chosen.append(int(k))
+        if len(chosen) < n_robots:
+            raise ScanfleetError(f"scene '{self.name}': only {len(chosen)} start spots {spacing:.2f} m apart fit on its "
+                                 f"floor for {n_robots} robots; use capture.start_layout=spread or fewer robots")
+        poses = np.zeros((n_robots, 3))
+        for r, k in enumerate(chosen[:n_robots]):
+            d = xy[k] - xy[anchor] if r else self._room_center_at(xy[k]) - xy[k]
             poses[r] = (*xy[k], math.atan2(d[1], d[0]) if np.hypot(*d) > 0.3 else 0.0)
         return poses
 
