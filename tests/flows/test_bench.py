@@ -425,3 +425,28 @@ def test_compare_cells_pairs_a_tuning_sweeps_cells_with_the_default_ones(tmp_pat
     assert "| recall | 0.960 ± 0.009 | +0.002 ± 0.007 |" in done.stdout
     failed = subprocess.run([sys.executable, str(script), str(tmp_path), str(tuned)], capture_output=True, text=True, cwd=repo)
     assert failed.returncode != 0 and "no results cell in" in failed.stderr
+
+
+def test_shared_parts_counts_robots_given_fewer_tasks_of_their_mode_than_they_reach():
+    """bench/bench_shared_parts.py: a robot alone in its part takes every task of its mode it reaches (not sharing);
+    two explorers that reach the same 10 tasks and split them share; an iteration without a modes table is skipped."""
+    import importlib.util
+    from types import SimpleNamespace
+
+    import pyarrow as pa
+
+    script = Path(__file__).resolve().parents[2] / "bench" / "bench_shared_parts.py"
+    spec = importlib.util.spec_from_file_location("bench_shared_parts", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+
+    def outputs(**tables):
+        return SimpleNamespace(hashes=dict.fromkeys(tables, "h"), table=lambda name: tables[name])
+
+    modes = pa.table({"robot": [0, 1, 2], "mode": ["exploration", "exploration", "reconstruction"],
+                      "n_exp_local": [10, 10, 4], "n_rec_local": [0, 0, 3]})
+    assignment = pa.table({"task_id": list(range(13)), "robot": [0] * 6 + [1] * 4 + [2] * 3})
+    stored = {(0, "assign_modes"): outputs(modes=modes), (0, "cluster"): outputs(assignment=assignment),
+              (1, "cluster"): outputs(assignment=assignment)}
+    run = SimpleNamespace(iterations=lambda: [0, 1], store=SimpleNamespace(outputs=lambda it, stage: stored.get((it, stage))))
+    assert module.shared_robot_iterations(run) == (2, 3)
