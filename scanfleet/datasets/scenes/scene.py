@@ -14,6 +14,7 @@ import pyarrow as pa
 
 from scanfleet.datasets.scenes.mesh_building import _free_from_solids
 from scanfleet.datasets.scenes.textures import _pattern
+from scanfleet.config import START_LAYOUTS
 from scanfleet.errors import InputError, ScanfleetError
 
 log = logging.getLogger(__name__)
@@ -280,8 +281,8 @@ class Scene:
         open spot, or 'together' at that spot and the nearest spots TOGETHER_SPACING m apart, facing outwards."""
         if n_robots < 0:
             raise InputError(f"n_robots must be >= 0, got {n_robots}")
-        if layout not in ("spread", "together"):
-            raise InputError(f"start layout must be 'spread' or 'together', not {layout!r}")
+        if layout not in START_LAYOUTS:
+            raise InputError(f"start layout must be one of {', '.join(START_LAYOUTS)}, not {layout!r}")
         res = 0.05
         walk, origin = self.traversable_map(res, robot_radius)
         walk = _largest_component(walk)
@@ -299,12 +300,7 @@ class Scene:
         for _ in range(1, n_robots):
             chosen.append(int(np.argmax(dist)))
             dist = np.minimum(dist, np.linalg.norm(xy - xy[chosen[-1]], axis=1))
-        poses = np.zeros((n_robots, 3))
-        for r, k in enumerate(chosen[:n_robots]):
-            target = self._room_center_at(xy[k])
-            d = target - xy[k]
-            poses[r] = (*xy[k], math.atan2(d[1], d[0]) if np.hypot(*d) > 0.3 else 0.0)
-        return poses
+        return np.array([(*xy[k], _heading(self._room_center_at(xy[k]) - xy[k])) for k in chosen[:n_robots]]).reshape(-1, 3)
 
     def _together_poses(self, xy: np.ndarray, anchor: int, dist: np.ndarray, n_robots: int, robot_radius: float) -> np.ndarray:
         """Robots side by side: the anchor spot, then greedily the nearest candidate spots at least TOGETHER_SPACING m
@@ -319,11 +315,8 @@ class Scene:
         if len(chosen) < n_robots:
             raise ScanfleetError(f"scene '{self.name}': only {len(chosen)} start spots {spacing:.2f} m apart fit on its "
                                  f"floor for {n_robots} robots; use capture.start_layout=spread or fewer robots")
-        poses = np.zeros((n_robots, 3))
-        for r, k in enumerate(chosen[:n_robots]):
-            d = xy[k] - xy[anchor] if r else self._room_center_at(xy[k]) - xy[k]
-            poses[r] = (*xy[k], math.atan2(d[1], d[0]) if np.hypot(*d) > 0.3 else 0.0)
-        return poses
+        return np.array([(*xy[k], _heading(xy[k] - xy[anchor] if r else self._room_center_at(xy[k]) - xy[k]))
+                         for r, k in enumerate(chosen[:n_robots])]).reshape(-1, 3)
 
     def _room_center_at(self, xy: np.ndarray) -> np.ndarray:
         """Centre of the room containing xy, else of the scene bounds."""
@@ -398,6 +391,11 @@ def _erode(free: np.ndarray, radius_cells: float) -> np.ndarray:
 
     padded = np.pad(free, 1, constant_values=False)
     return distance_transform_edt(padded)[1:-1, 1:-1] > radius_cells
+
+
+def _heading(direction: np.ndarray) -> float:
+    """Yaw (rad) along a 2D direction; 0 when it is shorter than 0.3 m (no clear way to face)."""
+    return math.atan2(direction[1], direction[0]) if np.hypot(*direction) > 0.3 else 0.0
 
 
 def _largest_component(mask: np.ndarray) -> np.ndarray:
