@@ -450,3 +450,29 @@ def test_shared_parts_counts_robots_given_fewer_tasks_of_their_mode_than_they_re
               (1, "cluster"): outputs(assignment=assignment)}
     run = SimpleNamespace(iterations=lambda: [0, 1], store=SimpleNamespace(outputs=lambda it, stage: stored.get((it, stage))))
     assert module.shared_robot_iterations(run) == (2, 3)
+
+
+def test_ablation_steps_prints_table_one_and_pairs_each_step_on_shared_seeds(tmp_path):
+    """bench/ablation_steps.py on house's committed cells gives the figures bench/RESULTS.md quotes (V5 and V6 identical
+    on every seed); a step whose methods share one seed is left out with a note; a missing folder is a clear error."""
+    repo = Path(__file__).resolve().parents[2]
+    script = repo / "bench" / "ablation_steps.py"
+    done = subprocess.run([sys.executable, str(script), str(repo / "bench" / "results" / "house"), "--since",
+                           "2026-12-18T09:00"], capture_output=True, text=True, cwd=repo, check=True)
+    assert "| V1 | 5 | 23.62 ± 1.28 | 0.757 ± 0.088 |" in done.stdout
+    assert "| V6 - V5 | the improved K-means | 5 | +0.00 ± 0.00 | +0.000 ± 0.000 |" in done.stdout
+    assert "| V6 - V2 | the semantic half (V4-V6 together) | 5 | -0.63 ± 1.41 | **-0.060 ± 0.050** |" in done.stdout
+
+    import shutil
+    scene = tmp_path / "house"
+    for method in ("V1", "V2"):
+        (scene / method).mkdir(parents=True)
+    for cell in sorted((repo / "bench" / "results" / "house" / "V1").glob("*-s[01]-*.csv")):
+        shutil.copy(cell, scene / "V1")
+    for cell in sorted((repo / "bench" / "results" / "house" / "V2").glob("*-s0-*.csv")):
+        shutil.copy(cell, scene / "V2")
+    partial = subprocess.run([sys.executable, str(script), str(scene)], capture_output=True, text=True, cwd=repo, check=True)
+    assert "left out: V2 - V1: 1 shared seed(s); a paired interval needs two" in partial.stdout
+    assert "| V1 | 2 |" in partial.stdout and "| V2 | 1 |" in partial.stdout
+    missing = subprocess.run([sys.executable, str(script), str(tmp_path / "nowhere")], capture_output=True, text=True, cwd=repo)
+    assert missing.returncode != 0 and "is not a folder" in missing.stderr
