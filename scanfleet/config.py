@@ -903,6 +903,9 @@ class UncertaintyConfig:
         _require(self.lambda_depth >= 0 and self.max_depth > 0, "uncertainty.lambda_depth must be >= 0 and max_depth > 0")
 
 
+PRUNE_CADENCES = ("iteration", "frames")
+
+
 @dataclass(frozen=True)
 class PruneConfig:
     """ASH-guided pruning: Gaussians far from every TSDF surface point are removed."""
@@ -911,10 +914,18 @@ class PruneConfig:
     """A Gaussian whose mean is farther than this (metres) from the nearest surface point is pruned."""
     every_frames: int = 30
     """Prune once at least this many frames arrived since the last pass (the paper: every 30 frames)."""
+    cadence: str = "iteration"
+    """Where the pass runs: 'iteration' (the `prune` stage after each iteration's 3DGS update, once every_frames
+    frames arrived since the last pass: about one pass per iteration) or 'frames' (inside update_gaussians, which
+    then trains the new frames in chunks that end at every multiple of every_frames frames of the run, and prunes
+    after each such chunk against this iteration's TSDF surface, as the paper's every 30 frames; the prune stage is
+    then absent from the DAG)."""
 
     def validate(self) -> None:
         _require(self.max_distance > 0, "prune.max_distance must be positive")
         _require(self.every_frames >= 1, "prune.every_frames must be at least 1")
+        _require(self.cadence in PRUNE_CADENCES, f"prune.cadence must be one of {', '.join(PRUNE_CADENCES)}, not "
+                 f"{self.cadence!r}")
 
 
 @dataclass(frozen=True)
@@ -1320,7 +1331,8 @@ class RunConfig:
 
 # Fields added after results cells were kept (bench/results/), with their defaults: a config holding one of them at its
 # default gets the run id it had before the field existed (`run_id_dict`), so a sweep continues from its kept cells.
-DIGEST_NEUTRAL_DEFAULTS: dict[str, Any] = {"modes.share": "tasks", "capture.start_layout": "spread"}
+DIGEST_NEUTRAL_DEFAULTS: dict[str, Any] = {"modes.share": "tasks", "capture.start_layout": "spread",
+                                           "prune.cadence": "iteration"}
 
 
 def run_id_dict(config: "RunConfig") -> dict[str, Any]:

@@ -187,9 +187,12 @@ def test_a_field_added_after_cells_were_kept_leaves_the_run_ids_as_they_were():
 
     v6 = build_config("default", overrides={**variant_overrides("V6"), "scene": "house"})
     before = v6.to_dict()
-    assert before["modes"].pop("share") == DIGEST_NEUTRAL_DEFAULTS["modes.share"]
-    assert before["capture"].pop("start_layout") == DIGEST_NEUTRAL_DEFAULTS["capture.start_layout"]
-    assert run_id_dict(v6) == before  # the dict a config had before the field existed
+    for dotted, default in DIGEST_NEUTRAL_DEFAULTS.items():
+        section, field_name = dotted.split(".")
+        assert before[section].pop(field_name) == default
+    assert run_id_dict(v6) == before  # the dict a config had before the fields existed
+    seed_1 = build_config("default", overrides={**variant_overrides("V6"), "scene": "house", "seed": 1})
+    assert (Path(__file__).resolve().parents[1] / "bench" / "results" / "house" / "V6" / f"{default_run_id(seed_1)}.csv").is_file()
     digest = hashlib.sha256(json.dumps(before, sort_keys=True).encode()).hexdigest()[:8]
     assert default_run_id(v6) == f"house-default-r4-s0-{digest}"
     first = build_config("default", overrides={**variant_overrides("V6-EXPLORE-FIRST"), "scene": "house"})

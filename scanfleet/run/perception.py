@@ -279,30 +279,42 @@ def _restore_gaussians(ctx: RunContext, gs: GaussianState, iteration: int, key: 
 
 
 def update_gaussians_stage(ctx: RunContext, iteration: int, ingested: StageOutputs, gs: GaussianState, previous: StageOutputs | None,
-                           previous_update: StageOutputs | None) -> StageOutputs:
+                           previous_update: StageOutputs | None, fused: StageOutputs | None = None,
+                           maps: MapState | None = None) -> StageOutputs:
     """Seed and optimise the global 3DGS map on the new frames (and older keyframes); cache the loss in H_occ.
 
     `previous` is the last stage that wrote the map (prune or update_gaussians), `previous_update` the last
     update_gaussians (H_occ); the cache key uses their content, so an unchanged map after a pruning pass
-    that removed nothing new keeps the later updates.
+    that removed nothing new keeps the later updates. With prune.cadence 'frames' the update also prunes every
+    prune.every_frames frames against this iteration's TSDF surface (`fused`, `maps`: update_tsdf's outputs and maps).
     """
     import torch
 
     from scanfleet.stages.gaussians.uncertainty import update_surface_uncertainty
-    from scanfleet.stages.gaussians.update import update_gaussians
+    from scanfleet.stages.gaussians.update import update_gaussians, update_gaussians_pruning_every
 
     cfg = ctx.config
+    pruning_inside = cfg.prune.cadence == "frames"
+    if pruning_inside and (fused is None or maps is None):
+        raise ValueError("update_gaussians with prune.cadence 'frames' needs this iteration's update_tsdf outputs and maps")
     previous_key = previous.key if previous is not None else ""
     inputs = {"frames": ingested.hashes["frames"],
               "gaussians": previous.hashes["gaussians"] if previous is not None else "",
               "occupied_voxels": previous_update.hashes["occupied_voxels"] if previous_update is not None else ""}
+    if pruning_inside:
+        inputs["tsdf"] = fused.key
 
     def compute():
         torch.set_num_threads(cfg.gaussians.threads)
         if gs.key != previous_key:
             _restore_gaussians(ctx, gs, iteration - 1, previous_key)
         frames = ingested.value if ingested.value is not None else table_to_frames(ingested.table("frames"))
-        gs.gmap, rows = update_gaussians(gs.gmap, frames, gs.keyframes, cfg.gaussians)
+        if pruning_inside:
+            ensure_maps(ctx, maps, iteration, fused.key)
+            gs.gmap, rows, _ = update_gaussians_pruning_every(gs.gmap, frames, gs.keyframes, cfg.gaussians,
+                                                              maps.tsdf.surface_points(), cfg.prune, gs.frames_seen)
+        else:
+            gs.gmap, rows = update_gaussians(gs.gmap, frames, gs.keyframes, cfg.gaussians)
         gs.cache, _, _ = update_surface_uncertainty(gs.gmap, frames, gs.cache, cfg.uncertainty)
         gs.keyframes += list(frames)
         gs.frames_seen += len(frames)

@@ -216,7 +216,13 @@ class _Iteration:
 
     def update_gaussians(self) -> None:
         st = self.state
-        if self.ctx.config.gaussians.enabled:  # beside update_tsdf
+        config = self.ctx.config
+        if not config.gaussians.enabled:
+            return
+        if config.prune.cadence == "frames":  # prunes inside, against this iteration's TSDF surface: after update_tsdf
+            self.submit("update_gaussians", update_gaussians_stage, self.get("ingest"), st.gaussians, st.previous_gaussians,
+                        st.previous_update, self._fused(), st.maps)
+        else:  # beside update_tsdf
             self.submit("update_gaussians", update_gaussians_stage, self.get("ingest"), st.gaussians, st.previous_gaussians,
                         st.previous_update)
 
@@ -236,6 +242,8 @@ class _Iteration:
     def prune(self) -> None:
         st = self.state
         fused, updated = self._fused(), self._updated()
+        if self.ctx.config.prune.cadence != "iteration":  # update_gaussians pruned already
+            return
         if updated is None or not prune_due(st.frame_index, st.frames_at_last_prune, self.ctx.config.prune.every_frames):
             return
         self.submit("prune", prune_stage, updated, fused, st.maps, st.gaussians, st.frame_index)

@@ -163,3 +163,22 @@ def test_the_final_refinement_changes_only_the_final_map_and_is_cached(tmp_path)
     assert second.metrics["psnr_online_db"] == pytest.approx(first.metrics["psnr_db"])
     assert second.metrics["psnr_db"] > second.metrics["psnr_online_db"]
     assert run_reconstruction(refined, tmp_path, progress=False).stages_recomputed == 0
+
+
+def test_pruning_every_30_frames_inside_the_update_replaces_the_prune_stage(tmp_path):
+    """prune.cadence 'frames': no prune stage runs; update_gaussians prunes once per 30 frames of the run against that
+    iteration's TSDF surface (its training log says how many it removed); the run id changes only with the setting."""
+    from scanfleet.config import run_id_dict
+
+    base = build_config("smoke", overrides={"capture.view_budget": 64, "variant": "V1", "refine.steps": 0})
+    cfg = build_config("smoke", overrides={"capture.view_budget": 64, "variant": "V1", "refine.steps": 0,
+                                           "prune.cadence": "frames"})
+    assert "cadence" not in run_id_dict(base)["prune"] and run_id_dict(cfg)["prune"]["cadence"] == "frames"
+    result = run_reconstruction(cfg, tmp_path, progress=False)
+    stages = {r["stage"] for r in _timings(result.run_dir)}
+    assert "update_gaussians" in stages and "prune" not in stages
+    assert not list(result.run_dir.glob("iter_*/prune"))
+    logs = [pq.read_table(p).to_pandas() for p in sorted(result.run_dir.glob("iter_*/update_gaussians/training_log.parquet"))]
+    surface_passes = sum(int((log["kind"] == "surface_prune").sum()) for log in logs)
+    assert surface_passes == 64 // 30
+    assert result.metrics["psnr_db"] > 10

@@ -253,3 +253,45 @@ def update_gaussians(gmap: GaussianMap | None, new_frames, keyframes_pool=(), cf
     log.info("update_gaussians: %d new frames, %d Gaussians (%d pruned), %.2f s", len(new), len(gmap), n_pruned,
              time.perf_counter() - t_start)
     return gmap, rows
+
+
+def prune_chunks(n_new: int, frames_before: int, every: int) -> list[tuple[int, int, bool]]:
+    """Split n_new frames, the run having seen frames_before, into (start, stop, prune after) chunks that end where the
+    run's frame count reaches a multiple of `every` (prune after: True) or at the last new frame (False otherwise)."""
+    chunks, start = [], 0
+    while start < n_new:
+        stop = min(n_new, start + every - (frames_before + start) % every)
+        chunks.append((start, stop, (frames_before + stop) % every == 0))
+        start = stop
+    return chunks
+
+
+def update_gaussians_pruning_every(gmap: GaussianMap | None, new_frames, keyframes_pool, cfg: GaussianUpdateConfig,
+                                   surface_points: np.ndarray, prune_cfg, frames_before: int):
+    """update_gaussians with the paper's ASH pruning every prune_cfg.every_frames frames: (map, log rows, n pruned).
+
+    The new frames are trained in the chunks of prune_chunks(); each chunk is one update_gaussians call (seed,
+    optimise, densify, opacity prune) whose older keyframes include the earlier chunks, and after each chunk that
+    reaches a multiple of every_frames frames of the run, Gaussians farther than prune_cfg.max_distance from the
+    (P, 3) TSDF surface points (metres) are removed (log rows of kind 'surface_prune'). The update's base Adam steps
+    (cfg.steps) are shared out over the chunks by their frame counts, so a whole update trains as many steps as one
+    update_gaussians call on every new frame.
+    """
+    from dataclasses import replace
+
+    from scanfleet.stages.gaussians.prune import prune_far_from_surface
+
+    frames, pool = list(new_frames), list(keyframes_pool)
+    rows: list[dict] = []
+    n_pruned = 0
+    for start, stop, prune_after in prune_chunks(len(frames), frames_before, prune_cfg.every_frames):
+        base_steps = round(cfg.steps * stop / len(frames)) - round(cfg.steps * start / len(frames))
+        gmap, chunk_rows = update_gaussians(gmap, frames[start:stop], pool, replace(cfg, steps=base_steps))
+        rows += chunk_rows
+        pool += frames[start:stop]
+        if prune_after and gmap is not None and len(gmap):
+            t0 = time.perf_counter()
+            gmap, removed = prune_far_from_surface(gmap, surface_points, prune_cfg)
+            n_pruned += removed
+            rows.append(_row("surface_prune", n_gaussians=len(gmap), n_pruned=removed, seconds=time.perf_counter() - t0))
+    return gmap, rows, n_pruned

@@ -151,3 +151,34 @@ def test_a_frame_that_sees_no_gaussian_trains_nothing_instead_of_failing(box_vie
     assert sum(r["kind"] == "step" for r in rows) == 10
     assert torch.equal(after.means.detach(), before)  # nothing was learnt from it
     assert "see no Gaussian" in caplog.text
+
+
+def test_prune_chunks_end_at_every_multiple_of_the_runs_frame_count():
+    from scanfleet.stages.gaussians.update import prune_chunks
+
+    assert prune_chunks(70, 20, 30) == [(0, 10, True), (10, 40, True), (40, 70, True)]
+    assert prune_chunks(25, 0, 30) == [(0, 25, False)]
+    assert prune_chunks(45, 31, 30) == [(0, 29, True), (29, 45, False)]
+    assert prune_chunks(0, 5, 30) == []
+
+
+def test_pruning_every_two_frames_inside_the_update_keeps_only_gaussians_near_the_surface(box_views):
+    """The paper's cadence: the four views are trained two at a time and pruned after each pair against the floor
+    alone, so no wall Gaussian survives; the update trains as many Adam steps as one call on all four views."""
+    from scanfleet.config import PruneConfig
+    from scanfleet.stages.gaussians.update import update_gaussians_pruning_every, update_steps
+
+    train, _ = box_views
+    cfg = GaussianUpdateConfig(steps=9, steps_per_new_frame=2.0, seed_pixel_stride=2)
+    g = np.arange(-1.5, 2.0, 0.02)
+    x, y = np.meshgrid(g, np.arange(-2.0, 2.0, 0.02))
+    floor = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
+    prune = PruneConfig(max_distance=0.05, every_frames=2, cadence="frames")
+    whole, whole_rows = update_gaussians(None, train, [], cfg)
+    gmap, rows, n_pruned = update_gaussians_pruning_every(None, train, [], cfg, floor, prune, frames_before=0)
+    assert (whole.means[:, 2].abs() > 0.05).sum() > 100  # the walls are in the unpruned map
+    assert len(gmap) > 100 and bool((gmap.means[:, 2].abs() <= 0.05).all())
+    surface_rows = [r for r in rows if r["kind"] == "surface_prune"]
+    assert len(surface_rows) == 2 and sum(r["n_pruned"] for r in surface_rows) == n_pruned > 100
+    assert sum(r["kind"] == "step" for r in rows) == sum(r["kind"] == "step" for r in whole_rows) == update_steps(cfg, 4)
+    assert all(set(r) == set(LOG_COLUMNS) for r in rows)
