@@ -20,9 +20,9 @@ from pathlib import Path
 import pandas as pd
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from compare_cells import newest_cells  # noqa: E402  (the sibling script; bench/ is not a package)
+from compare_cells import newest_since  # noqa: E402  (the sibling script; bench/ is not a package)
 
-from scanfleet.flows.bench_report import t_interval  # noqa: E402
+from scanfleet.flows.bench_report import folder_cells, t_interval  # noqa: E402
 
 METRICS = (("psnr_db", "refined PSNR (dB)", 2), ("recall_observable", "recall", 3),
            ("completion_observable_cm", "completion (cm)", 2), ("recall_observable_auc", "recall AUC", 3))
@@ -45,12 +45,10 @@ def scene_cells(scene_dir: Path, since: str = "") -> dict[str, pd.DataFrame]:
         raise SystemExit(f"{scene_dir} is not a folder: give one scene's results folder, e.g. bench/results/house")
     cells: dict[str, pd.DataFrame] = {}
     for folder in sorted(p for p in scene_dir.iterdir() if p.is_dir()):
-        if not any(folder.glob("*.csv")):
-            continue
-        try:
-            cells[folder.name] = newest_cells(folder, since)
-        except SystemExit:
-            continue  # no complete cell after `since`: the method is absent from the table
+        kept = folder_cells(folder)
+        newest = newest_since(kept, since) if not kept.empty else kept
+        if len(newest):  # a method with no complete cell after `since` is absent from the table
+            cells[folder.name] = newest
     if not cells:
         raise SystemExit(f"no complete results cell under {scene_dir}/<method>/ (finished at or after {since!r})")
     return cells

@@ -24,12 +24,17 @@ METRICS = (("psnr_db", "refined PSNR (dB)", 2), ("recall_observable", "recall", 
            ("path_length_m", "path (m)", 1), ("T_GP_s", "T_GP (s)", 2))
 
 
+def newest_since(cells: pd.DataFrame, since: str = "") -> pd.DataFrame:
+    """One row per seed (maybe none): the newest complete of these cells finished at or after `since` (ISO time)."""
+    return newest_complete_cells(cells[cells["finished_at"].astype(str) >= since])
+
+
 def newest_cells(folder: Path, since: str = "") -> pd.DataFrame:
     """One row per seed: the newest complete cell in folder finished at or after `since` (ISO time, '' for any)."""
     cells = folder_cells(folder)
     if cells.empty:
         raise SystemExit(f"no results cell in {folder}: give a folder `scanfleet bench` kept cells in (<results>/<scene>/<method>)")
-    newest = newest_complete_cells(cells[cells["finished_at"].astype(str) >= since])
+    newest = newest_since(cells, since)
     if newest.empty:
         raise SystemExit(f"no complete cell in {folder} finished at or after {since!r}")
     return newest

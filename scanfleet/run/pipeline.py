@@ -219,12 +219,10 @@ class _Iteration:
         config = self.ctx.config
         if not config.gaussians.enabled:
             return
-        if config.prune.cadence == "frames":  # prunes inside, against this iteration's TSDF surface: after update_tsdf
-            self.submit("update_gaussians", update_gaussians_stage, self.get("ingest"), st.gaussians, st.previous_gaussians,
-                        st.previous_update, self._fused(), st.maps)
-        else:  # beside update_tsdf
-            self.submit("update_gaussians", update_gaussians_stage, self.get("ingest"), st.gaussians, st.previous_gaussians,
-                        st.previous_update)
+        # beside update_tsdf, or after it when the update prunes inside against this iteration's TSDF surface
+        surface = (self._fused(), st.maps) if config.prune.cadence == "frames" else ()
+        self.submit("update_gaussians", update_gaussians_stage, self.get("ingest"), st.gaussians, st.previous_gaussians,
+                    st.previous_update, *surface)
 
     def _fused(self) -> StageOutputs:
         fused = self.get("update_tsdf")

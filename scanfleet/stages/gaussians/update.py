@@ -6,6 +6,7 @@ import importlib
 import logging
 import math
 import time
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -13,6 +14,7 @@ import torch
 from scanfleet.config import GaussianUpdateConfig
 from scanfleet.stages.gaussians.frames import PreparedFrame, prepare_frame
 from scanfleet.stages.gaussians.model import GaussianMap, cap_seeds, seeds_from_depth
+from scanfleet.stages.gaussians.prune import prune_far_from_surface
 from scanfleet.stages.gaussians.quality import ssim_map
 
 log = logging.getLogger(__name__)
@@ -277,10 +279,6 @@ def update_gaussians_pruning_every(gmap: GaussianMap | None, new_frames, keyfram
     (cfg.steps) are shared out over the chunks by their frame counts, so a whole update trains as many steps as one
     update_gaussians call on every new frame.
     """
-    from dataclasses import replace
-
-    from scanfleet.stages.gaussians.prune import prune_far_from_surface
-
     frames, pool = list(new_frames), list(keyframes_pool)
     rows: list[dict] = []
     n_pruned = 0
