@@ -306,7 +306,9 @@ def bench(preset: str = typer.Option("smoke", "--preset", help="bench preset: sm
                                                                            "(repeatable: --seed 0..4, --seed 0 --seed 3)"),
           results: Optional[Path] = typer.Option(Path("bench/results"), "--results",
                                                  help="keep each finished run's row here; skip the cells already here"),
-          oracle: bool = typer.Option(False, "--oracle", help="also run each layout's exhaustive capture (the ceiling)"),
+          oracle: bool = typer.Option(False, "--oracle", help="also run each layout's exhaustive capture (the ceiling), "
+                                                               "on the workers beside the runs; kept in the results "
+                                                               "folder (<scene>/ORACLE/) and never run twice"),
           from_results: bool = typer.Option(False, "--from-results",
                                             help="run nothing: the tables from the newest kept results cell of each "
                                                  "scene, variant and seed (cells of several commits in one report)"),
@@ -321,6 +323,9 @@ def bench(preset: str = typer.Option("smoke", "--preset", help="bench preset: sm
         if from_results:
             if set_:
                 raise ConfigError("--from-results reads the kept cells as they are; --set has nothing to change there")
+            if oracle:
+                raise ConfigError("--from-results runs nothing, and reads the ceilings kept in the results folder; run "
+                                  "them with `scanfleet bench --oracle` (it skips the cells already kept)")
             report = report_from_results(preset, out, scenes or None, variants or None, seeds or None,
                                          results or Path("bench/results"))
             for note in report["cells"]["replaced"]:

@@ -652,7 +652,8 @@ class PackagedProposerConfig:
     merge_similarity: float = 0.75
     """Replaces segment.merge_similarity with this proposer."""
     threads: int = 0
-    """torch threads for MobileSAM (0: torch's default)."""
+    """torch and OpenCV threads of the packaged models while they run (0: one, so their masks do not depend on the
+    machine's cores; more is faster, and the masks then depend on the count in their last bits)."""
 
     def validate(self) -> None:
         _require(self.encoder_size % 64 == 0 and 256 <= self.encoder_size <= 1024,
@@ -1252,9 +1253,13 @@ class MetricsConfig:
     observable_station_spacing: float = 0.5
     """Spacing in metres of the camera stations on the reachable floor from which the observable ground truth is
     ray-cast (`scanfleet.evaluation.observable`)."""
+    oracle_station_spacing: float = 1.0
+    """Spacing in metres of the oracle ceiling's stations (24 views each, `scanfleet.flows.oracle`): 1 m gives
+    studio about 900 views and house about 4300; a coarser one makes a cheaper, lower ceiling."""
 
     def validate(self) -> None:
         _require(self.samples_per_m2 > 0, "metrics.samples_per_m2 must be positive")
+        _require(self.oracle_station_spacing > 0, "metrics.oracle_station_spacing must be positive")
         _require(self.n_test_views >= 0, "metrics.n_test_views must not be negative")
         _require(self.observable_station_spacing > 0, "metrics.observable_station_spacing must be positive")
         _require(self.recall_threshold > 0, "metrics.recall_threshold must be positive")
@@ -1332,7 +1337,7 @@ class RunConfig:
 # Fields added after results cells were kept (bench/results/), with their defaults: a config holding one of them at its
 # default gets the run id it had before the field existed (`run_id_dict`), so a sweep continues from its kept cells.
 DIGEST_NEUTRAL_DEFAULTS: dict[str, Any] = {"modes.share": "tasks", "capture.start_layout": "spread",
-                                           "prune.cadence": "iteration"}
+                                           "prune.cadence": "iteration", "metrics.oracle_station_spacing": 1.0}
 
 
 def run_id_dict(config: "RunConfig") -> dict[str, Any]:

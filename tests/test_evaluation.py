@@ -130,21 +130,41 @@ def test_curve_arithmetic():
     assert area_under_curve(curve, 400) == pytest.approx(0.75)
 
 
-def test_oracle_ceiling_is_stored_and_divides_the_bench_values(tmp_path, monkeypatch):
+def test_oracle_ceilings_are_kept_in_the_cache_and_the_results_folder_and_divide_the_bench_values(tmp_path, monkeypatch):
+    """Storage and lookup of ceilings (the capture itself runs in tests/flows/test_bench.py, on the bench's workers)."""
     import pandas as pd
 
     from scanfleet.flows import oracle
+    from scanfleet.flows.bench import missing_ceilings, oracle_layouts, sweep_runs
     from scanfleet.flows.bench_report import add_ceiling_columns
-    from scanfleet.flows.bench import sweep_runs
 
-    monkeypatch.setattr(oracle, "ORACLE_STATION_SPACING", 2.0)  # a handful of stations: a quick capture
-    config = build_config("smoke", overrides={"scene": "tiny", "gaussians.enabled": False})
+    monkeypatch.setenv("SCANFLEET_CACHE_DIR", str(tmp_path / "cache"))
+    quick = {"gaussians.enabled": False, "metrics.oracle_station_spacing": 2.0}
+    config = build_config("smoke", overrides={"scene": "tiny", **quick})
     scene = load_scene("tiny")
-    assert oracle.stored_ceiling(scene, config) is None
-    ceiling = oracle.oracle_ceiling("tiny", config, tmp_path, progress=False)
-    assert 0.5 < ceiling["recall_observable"] <= 1.0 and ceiling["views"] == len(oracle.oracle_viewpoints(scene, config))
-    assert oracle.stored_ceiling(scene, config) == ceiling  # stored beside the observable ground truth
-    run = sweep_runs(["tiny"], ["V1"], [0], "smoke", overrides={"gaussians.enabled": False})[0]
-    per_run = pd.DataFrame([{"run_id": run.run_id, "status": "complete", "recall_observable": 0.5 * ceiling["recall_observable"]}])
-    assert add_ceiling_columns(per_run, [run])
+    results = tmp_path / "results"
+    runs = sweep_runs(["tiny"], ["V1", "V2"], [0], "smoke", overrides=quick)
+    assert len(oracle_layouts(runs)) == 1 and len(missing_ceilings(runs, str(results))) == 1  # one layout, no ceiling
+    assert oracle.stored_ceiling(scene, config, results_dir=results) is None
+    ceiling = {"recall_observable": 0.9, "psnr_db": 30.0, "views": 48.0}
+    oracle.keep_ceiling(scene, config, None, results, ceiling)  # what oracle_ceiling writes after its capture
+    assert oracle.stored_ceiling(scene, config) == ceiling and missing_ceilings(runs, str(results)) == []
+    assert len(list((results / "tiny" / oracle.ORACLE_FOLDER).glob("oracle-tiny-*.json"))) == 1
+    per_run = pd.DataFrame([{"run_id": runs[0].run_id, "status": "complete", "recall_observable": 0.45, "psnr_db": 27.0}])
+    assert add_ceiling_columns(per_run, runs[:1])
     assert per_run.loc[0, "recall_observable_of_ceiling"] == pytest.approx(0.5)
+    assert per_run.loc[0, "psnr_db_of_ceiling"] == pytest.approx(0.9)
+
+    # another machine: an empty cache and the committed results folder
+    monkeypatch.setenv("SCANFLEET_CACHE_DIR", str(tmp_path / "other-cache"))
+    assert oracle.stored_ceiling(scene, config) is None and len(missing_ceilings(runs, None)) == 1
+    per_run = per_run[["run_id", "status", "recall_observable", "psnr_db"]].copy()
+    assert not add_ceiling_columns(per_run.copy(), runs[:1])
+    assert add_ceiling_columns(per_run, runs[:1], results)
+    assert per_run.loc[0, "recall_observable_of_ceiling"] == pytest.approx(0.5)
+    assert oracle.oracle_ceiling("tiny", config, tmp_path / "runs", progress=False, results_dir=results) == ceiling
+    assert oracle.stored_ceiling(scene, config) == ceiling  # read from the results folder (no capture), cached here
+    assert not (tmp_path / "runs").exists()
+    coarser = build_config("smoke", overrides={"scene": "tiny", **quick, "metrics.oracle_station_spacing": 3.0})
+    assert oracle.oracle_key(scene, coarser) != oracle.oracle_key(scene, config)
+    assert len(oracle.oracle_viewpoints(scene, coarser)) < len(oracle.oracle_viewpoints(scene, config))

@@ -34,7 +34,9 @@ import scanfleet.flows  # noqa: F401  (Prefect defaults before prefect is import
 
 import datetime as _dt
 import hashlib
+import json
 import logging
+import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -199,6 +201,41 @@ def bench_run(scene: str, variant: str, seed: int, config: dict, out_dir: str, r
             **run_sweep_entry(config, out_dir, run_id, rerun_complete)}
 
 
+@task(name="bench_oracle", task_run_name="oracle-{scene}-s{seed}", cache_policy=NO_CACHE, persist_result=False,
+      log_prints=False)
+def bench_oracle(scene: str, seed: int, config: dict, out_dir: str, results_dir: str | None = None) -> dict:
+    """One layout's exhaustive capture (the ceiling) as a Prefect task, beside the sweep's runs on the Dask workers."""
+    from scanfleet.flows.oracle import oracle_ceiling
+
+    _quiet_dask_logs()
+    return oracle_ceiling(scene, config_from_dict(config), Path(out_dir) / "oracle", progress=False,
+                          results_dir=results_dir)
+
+
+def oracle_layouts(runs: list[SweepRun]) -> list[SweepRun]:
+    """One run per (scene, seed, settings the ceiling depends on): the layouts whose ceiling a sweep needs."""
+    from scanfleet.flows.oracle import SECTIONS
+
+    chosen: dict[tuple, SweepRun] = {}
+    for run in runs:
+        settings = json.dumps({k: run.config.get(k) for k in SECTIONS}, sort_keys=True, default=str)
+        chosen.setdefault((run.scene, run.seed, settings), run)
+    return list(chosen.values())
+
+
+def missing_ceilings(runs: list[SweepRun], results_dir: str | None) -> list[SweepRun]:
+    """Of oracle_layouts(runs), those whose ceiling is stored neither in the cache nor in the results folder."""
+    from scanfleet.datasets.scenes import load_scene
+    from scanfleet.flows.oracle import stored_ceiling
+
+    missing = []
+    for run in oracle_layouts(runs):
+        config = config_from_dict(run.config)
+        if stored_ceiling(load_scene(run.scene, seed=config.seed), config, results_dir=results_dir) is None:
+            missing.append(run)
+    return missing
+
+
 def _quiet_dask_logs() -> None:
     """Dask logs every worker start and stop at INFO; keep its warnings (memory, killed workers) only."""
     logger = logging.getLogger("distributed")
@@ -272,16 +309,36 @@ def bench_flow(scenes: list[str], variants: list[str], seeds: list[int], preset:
         else:
             pending.append(run)
     log.info("bench %s: %d runs, %d complete already or kept in the results folder, %d to run", name, len(runs), len(runs) - len(pending), len(pending))
+    # each layout's exhaustive capture, stored once beside its observable ground truth (and in the results folder):
+    # on the workers with the runs, the longest first, since one capture costs several runs
+    ceilings = missing_ceilings(runs, results_dir) if oracle else []
+    if oracle:
+        log.info("bench %s: %d layout ceilings to compute, %d stored already", name, len(ceilings),
+                 len(oracle_layouts(runs)) - len(ceilings))
     failures: dict[str, str] = {}
-    if pending:
+    if pending or ceilings:
         from prefect.futures import as_completed
 
         runner = dask_task_runner(dask_address, n_workers, _prefect_api_url())
         with runner:
+            oracle_futures = {runner.submit(bench_oracle, {"scene": r.scene, "seed": r.seed, "config": r.config,
+                                                           "out_dir": out, "results_dir": results_dir}): r
+                              for r in ceilings}
             futures = {runner.submit(bench_run, {"scene": r.scene, "variant": r.variant, "seed": r.seed, "config": r.config,
                                                  "out_dir": out, "run_id": r.run_id, "rerun_complete": rerun_complete}): r
                        for r in pending}
-            for future in as_completed(list(futures)):
+            for future in as_completed(list(oracle_futures) + list(futures)):
+                if future in oracle_futures:
+                    layout = oracle_futures[future]
+                    try:
+                        ceiling = future.result()
+                        log.info("bench %s: ceiling of %s seed %d: recall_observable %.3f, psnr %.2f dB (%d views)", name,
+                                 layout.scene, layout.seed, ceiling.get("recall_observable", math.nan),
+                                 ceiling.get("psnr_db", math.nan), int(ceiling.get("views", 0)))
+                    except Exception as exc:  # noqa: BLE001 - a failed ceiling leaves the runs' tables whole
+                        failures[f"oracle-{layout.scene}-s{layout.seed}"] = f"{type(exc).__name__}: {exc}"
+                        log.error("bench %s: ceiling of %s seed %d failed: %s", name, layout.scene, layout.seed, exc)
+                    continue
                 run = futures[future]
                 try:
                     outcome = future.result()
@@ -297,11 +354,6 @@ def bench_flow(scenes: list[str], variants: list[str], seeds: list[int], preset:
                     write_cell(results_dir, run, read_run_row(out, run, curve), curve)
                 log.info("bench %s: run %s %s in %.0f s (%d stages computed, %d reused)", name, run.run_id,
                          outcome["action"], outcome["wall_s"], outcome["stages_recomputed"], outcome["stages_cached"])
-    if oracle:  # each layout's exhaustive capture, stored beside its observable ground truth (computed once)
-        from scanfleet.flows.oracle import oracle_ceiling
-
-        for run in {(r.scene, r.seed): r for r in runs}.values():
-            oracle_ceiling(run.scene, config_from_dict(run.config), Path(out) / "oracle", progress=False)
     sweep = {"name": name, "scenes": list(scenes), "variants": [_canonical_variant(v) for v in variants],
              "seeds": [int(s) for s in seeds], "preset": preset, "overrides": dict(overrides or {}),
              "scene_overrides": dict(scene_overrides or {}), "dask_address": dask_address,

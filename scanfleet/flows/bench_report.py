@@ -247,9 +247,10 @@ def add_equal_view_columns(per_run: pd.DataFrame, curves: dict[str, pd.DataFrame
     return equal
 
 
-def add_ceiling_columns(per_run: pd.DataFrame, runs: list) -> bool:
-    """Add `recall_observable_of_ceiling` and `psnr_db_of_ceiling` (the run's value over its scene's stored oracle
-    ceiling, `scanfleet.flows.oracle`) and the ceilings themselves to per_run, in place; whether any was found."""
+def add_ceiling_columns(per_run: pd.DataFrame, runs: list, results_dir: str | Path | None = None) -> bool:
+    """Add `recall_observable_of_ceiling` and `psnr_db_of_ceiling` (the run's value over its layout's stored oracle
+    ceiling, `scanfleet.flows.oracle`, from the cache or the results folder) and the ceilings themselves to per_run,
+    in place; whether any was found."""
     from scanfleet.config import config_from_dict
     from scanfleet.datasets.scenes import load_scene
     from scanfleet.flows.oracle import has_stored_ceilings, stored_ceiling
@@ -259,13 +260,13 @@ def add_ceiling_columns(per_run: pd.DataFrame, runs: list) -> bool:
     scenes: dict[tuple[str, int], Any] = {}
     for index, row in per_run.iterrows():
         run = by_id.get(row["run_id"])
-        if run is None or row.get("status") != "complete" or not has_stored_ceilings(run.scene):
+        if run is None or row.get("status") != "complete" or not has_stored_ceilings(run.scene, results_dir=results_dir):
             continue
         config = config_from_dict(run.config)
         key = (run.scene, int(config.seed))
         if key not in scenes:
             scenes[key] = load_scene(run.scene, seed=config.seed)
-        ceiling = stored_ceiling(scenes[key], config)
+        ceiling = stored_ceiling(scenes[key], config, results_dir=results_dir)
         if ceiling is None:
             continue
         found = True
@@ -551,7 +552,8 @@ def summary_markdown(name: str, sweep: dict[str, Any], summary: pd.DataFrame, pe
     if ceiling_parts:
         lines += ["## Against the oracle ceiling", "",
                   "The ceiling is what an exhaustive capture with the same sensor and map settings reaches on the same "
-                  "layout (24 views at every metre of the reachable floor, `scanfleet.flows.oracle`); each value "
+                  "layout (24 views at stations on the reachable floor, `metrics.oracle_station_spacing` apart, 1 m by "
+                  "default; `scanfleet.flows.oracle`); each value "
                   "is a method's over the ceiling of its seed's layout, then averaged.", ""] + ceiling_parts
     paired_parts = []
     for scene in scenes:
@@ -592,7 +594,7 @@ def write_bench_report(out_dir: str | Path, name: str, runs: list, outcomes: dic
     bench_dir.mkdir(parents=True, exist_ok=True)
     per_run, curves = collect_runs(out_dir, runs, results_dir)
     equal_views = add_equal_view_columns(per_run, curves)
-    add_ceiling_columns(per_run, runs)
+    add_ceiling_columns(per_run, runs, results_dir)
     summary = aggregate(per_run)
     paired = paired_differences(per_run)
     atomic_write_bytes(bench_dir / "runs.csv", per_run.to_csv(index=False, na_rep="n/a").encode())

@@ -1,12 +1,14 @@
 """Oracle ceiling per scene: the metrics an exhaustive capture reaches with the same sensor and map settings.
 
 The exhaustive capture stands at stations on the reachable floor (as the observable ground truth's, one per
-`ORACLE_STATION_SPACING` square) and looks around: `ORACLE_YAWS` yaws x three pitches (the robot's lowest,
+`metrics.oracle_station_spacing` square, 1 m by default) and looks around: `ORACLE_YAWS` yaws x three pitches (the robot's lowest,
 middle and highest), noise as configured. It runs through the ordinary pipeline as a scripted trajectory of one
 robot (`capture.source='trajectory'`, the budget lifted to every pose), so its TSDF, 3DGS and metrics are made
 exactly as a method's are. Its metrics are stored beside the observable ground truth (`oracle-<scene>-<key>.json`,
 keyed on the mesh and the sensor, robot, TSDF, 3DGS and metrics settings); the bench tables divide each method's
-recall and PSNR by them.
+recall and PSNR by them. A bench with a results folder also keeps each ceiling there
+(`<results>/<scene>/ORACLE/oracle-<scene>-<key>.json`, committed like the cells), so a ceiling computed on a larger
+machine reaches the tables made on any other.
 """
 
 from __future__ import annotations
@@ -24,8 +26,6 @@ log = logging.getLogger(__name__)
 
 ORACLE_YAWS = 8
 """Yaws per station: 45 degrees apart, each seen twice by a 90 degree camera."""
-ORACLE_STATION_SPACING = 1.0
-"""Metres between the exhaustive capture's stations (24 views each): studio about 900 views, house about 4300."""
 CEILING_METRICS = ("recall_observable", "accuracy_observable_cm", "completion_observable_cm", "psnr_db",
                    "psnr_observable_db", "views")
 SECTIONS = ("sensor", "robot", "tsdf", "occupancy", "gaussians", "prune", "metrics", "ingest")
@@ -36,7 +36,7 @@ def oracle_viewpoints(scene, config) -> np.ndarray:
     from dataclasses import replace
 
     stations = reachable_stations(scene, replace(ObservableSettings.from_config(config),
-                                                 station_spacing=ORACLE_STATION_SPACING))
+                                                 station_spacing=config.metrics.oracle_station_spacing))
     pitches = np.radians(np.unique([config.robot.pitch_min_deg, (config.robot.pitch_min_deg + config.robot.pitch_max_deg) / 2,
                                     config.robot.pitch_max_deg]))
     yaws = np.arange(ORACLE_YAWS) * 2 * np.pi / ORACLE_YAWS
@@ -47,36 +47,56 @@ def oracle_viewpoints(scene, config) -> np.ndarray:
 def oracle_key(scene, config) -> str:
     """Cache key of a scene's ceiling: the mesh and the settings that make the capture and its maps."""
     settings = {name: json.loads(config.section_json(name)) for name in SECTIONS if hasattr(config, name)}
-    text = json.dumps({"mesh": mesh_digest(scene), "settings": settings, "yaws": ORACLE_YAWS,
-                       "spacing": ORACLE_STATION_SPACING, "version": 1},
+    text = json.dumps({"mesh": mesh_digest(scene), "settings": settings, "yaws": ORACLE_YAWS, "version": 2},
                       sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+ORACLE_FOLDER = "ORACLE"
+"""The method-folder name under <results>/<scene>/ where a bench keeps the scene's ceilings."""
+
+
+def _file_name(scene_name: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_" else "_" for c in str(scene_name))[:40] or "scene"
+
+
 def _ceiling_path(scene, config, folder: Path | None) -> Path:
-    name = "".join(c if c.isalnum() or c in "-_" else "_" for c in str(scene.name))[:40] or "scene"
-    return (folder or cache_dir()) / f"oracle-{name}-{oracle_key(scene, config)}.json"
+    return (folder or cache_dir()) / f"oracle-{_file_name(scene.name)}-{oracle_key(scene, config)}.json"
 
 
-def stored_ceiling(scene, config, folder: Path | None = None) -> dict[str, float] | None:
-    """The scene's stored ceiling for these settings, or None when it was never computed."""
-    path = _ceiling_path(scene, config, folder)
-    return json.loads(path.read_text())["metrics"] if path.is_file() else None
+def results_ceiling_folder(results_dir: str | Path, scene_name: str) -> Path:
+    """Where a results folder keeps a scene's ceilings: <results>/<scene>/ORACLE."""
+    return Path(results_dir) / scene_name / ORACLE_FOLDER
 
 
-def oracle_ceiling(scene_name: str, config, out_dir: str | Path, folder: Path | None = None, progress: bool = True
-                   ) -> dict[str, float]:
-    """Run the exhaustive capture of a scene (or read its stored result) and return the ceiling metrics."""
+def stored_ceiling(scene, config, folder: Path | None = None, results_dir: str | Path | None = None
+                   ) -> dict[str, float] | None:
+    """The scene's stored ceiling for these settings (the cache folder first, then the results folder), or None
+    when it was never computed."""
+    folders = [folder or cache_dir()]
+    if results_dir:
+        folders.append(results_ceiling_folder(results_dir, scene.name))
+    for candidate in folders:
+        path = _ceiling_path(scene, config, candidate)
+        if path.is_file():
+            return json.loads(path.read_text())["metrics"]
+    return None
+
+
+def oracle_ceiling(scene_name: str, config, out_dir: str | Path, folder: Path | None = None, progress: bool = True,
+                   results_dir: str | Path | None = None) -> dict[str, float]:
+    """Run the exhaustive capture of a scene (or read its stored result) and return the ceiling metrics; with
+    results_dir, the ceiling is also kept there (a stored one found only there is copied to the cache)."""
     from scanfleet.config import apply_overrides
     from scanfleet.datasets.scenes import load_scene
     from scanfleet.datasets.trajectory import Trajectory, write_trajectory
     from scanfleet.geometry import viewpoint_to_pose
     from scanfleet.run.pipeline import run_reconstruction
-    from scanfleet.store import atomic_write_json
 
     scene = load_scene(scene_name, seed=config.seed)
-    stored = stored_ceiling(scene, config, folder)
+    stored = stored_ceiling(scene, config, folder, results_dir)
     if stored is not None:
+        keep_ceiling(scene, config, folder, results_dir, stored)
         return stored
     views = oracle_viewpoints(scene, config)
     out_dir = Path(out_dir)
@@ -91,12 +111,27 @@ def oracle_ceiling(scene_name: str, config, out_dir: str | Path, folder: Path | 
     summary = run_reconstruction(run_config, out_dir, run_id=f"oracle-{scene.name}-{oracle_key(scene, config)}",
                                  progress=progress)
     metrics = {k: float(summary.metrics[k]) for k in CEILING_METRICS if k in summary.metrics}
-    atomic_write_json(_ceiling_path(scene, config, folder), {"scene": scene.name, "metrics": metrics,
-                                                             "run_id": summary.run_id, "views": len(views)})
+    keep_ceiling(scene, config, folder, results_dir, metrics, summary.run_id)
     return metrics
 
 
-def has_stored_ceilings(scene_name: str, folder: Path | None = None) -> bool:
+def keep_ceiling(scene, config, folder: Path | None, results_dir: str | Path | None, metrics: dict[str, float],
+          run_id: str | None = None) -> None:
+    """Write the ceiling to the cache folder and, with results_dir, to the results folder, where it is missing."""
+    from scanfleet.store import atomic_write_json
+
+    run_id = run_id or f"oracle-{scene.name}-{oracle_key(scene, config)}"
+    record = {"scene": scene.name, "seed": int(config.seed), "metrics": metrics, "run_id": run_id,
+              "views": int(metrics.get("views", 0))}
+    targets = [folder or cache_dir()] + ([results_ceiling_folder(results_dir, scene.name)] if results_dir else [])
+    for target in targets:
+        path = _ceiling_path(scene, config, target)
+        if not path.is_file():
+            atomic_write_json(path, record)
+
+
+def has_stored_ceilings(scene_name: str, folder: Path | None = None, results_dir: str | Path | None = None) -> bool:
     """Whether any ceiling of a scene of that name is stored (a cheap check before loading the scene)."""
-    name = "".join(c if c.isalnum() or c in "-_" else "_" for c in str(scene_name))[:40] or "scene"
-    return any((folder or cache_dir()).glob(f"oracle-{name}-*.json"))
+    pattern = f"oracle-{_file_name(scene_name)}-*.json"
+    folders = [folder or cache_dir()] + ([results_ceiling_folder(results_dir, scene_name)] if results_dir else [])
+    return any(any(Path(f).glob(pattern)) for f in folders)

@@ -320,6 +320,24 @@ def dask_cluster():
     cluster.close()
 
 
+def test_oracle_ceilings_run_on_the_workers_beside_the_runs_and_are_kept_with_the_cells(tmp_path):
+    from scanfleet.datasets.scenes import load_scene
+    from scanfleet.flows.oracle import ORACLE_FOLDER, oracle_viewpoints
+
+    quick = {**KILL_SWEEP["overrides"], "metrics.oracle_station_spacing": 2.0}  # a handful of stations
+    report = run_bench("smoke", tmp_path / "runs", n_workers=2, scenes=["tiny"], variants=["V1"], seeds=[0],
+                       overrides=quick, results_dir=tmp_path / "results", oracle=True, name="ceiling")
+    assert not report["failed"] and [r["status"] for r in report["runs"]] == ["complete"]
+    kept = list((tmp_path / "results" / "tiny" / ORACLE_FOLDER).glob("oracle-tiny-*.json"))
+    assert len(kept) == 1
+    record = json.loads(kept[0].read_text())
+    config = build_config("smoke", overrides={"scene": "tiny", **quick})
+    assert record["views"] == len(oracle_viewpoints(load_scene("tiny"), config)) and 0.5 < record["metrics"]["recall_observable"] <= 1
+    per_run = pd.read_csv(report["runs_csv"])
+    assert 0 < per_run.loc[0, "recall_observable_of_ceiling"] <= 1.05  # a 24-view run against a capture of every station
+    assert "## Against the oracle ceiling" in Path(report["summary_md"]).read_text()
+
+
 KILL_SCRIPT = textwrap.dedent("""
     import json, sys
     from scanfleet.flows.bench import bench_flow
@@ -410,6 +428,8 @@ def test_the_bench_command_takes_a_seed_range(tmp_path):
     assert paired[(paired["reference"] == "V1") & (paired["method"] == "V6")].iloc[0]["n_pairs"] == 5
     reversed_range = CliRunner().invoke(app, [*common, "--seed", "4..0"])
     assert reversed_range.exit_code != 0 and "lower seed first" in reversed_range.output
+    with_oracle = CliRunner().invoke(app, [*common, "--seed", "0", "--oracle"])  # reading only: nothing to capture
+    assert with_oracle.exit_code != 0 and "scanfleet bench --oracle" in with_oracle.output
 
 
 def test_compare_cells_pairs_a_tuning_sweeps_cells_with_the_default_ones(tmp_path):
