@@ -375,7 +375,7 @@ def kept_cell_runs(results_dir: str | Path, scenes: list[str], variants: list[st
     runs, notes = [], []
     for scene in scenes:
         for variant in (_canonical_variant(v) for v in variants):
-            cells = folder_cells(Path(results_dir) / scene / variant)
+            cells = folder_cells(cell_path(results_dir, scene, variant, "-").parent)
             if cells.empty:
                 continue
             cells = cells[cells["run_id"].str.contains(f"-{preset}-", regex=False)]

@@ -103,8 +103,10 @@ def curve_every_views(view_budget: int) -> int:
 
 
 def cell_path(results_dir: str | Path, scene: str, variant: str, run_id: str) -> Path:
-    """Where a run's summary row is kept: <results>/<scene>/<method>/<run id>.csv."""
-    return Path(results_dir) / scene / variant / f"{run_id}.csv"
+    """Where a run's summary row is kept: <results>/<scene>/<method>/<run id>.csv (a mesh path's scene by its stem)."""
+    from scanfleet.run.pipeline import scene_label
+
+    return Path(results_dir) / scene_label(scene) / variant / f"{run_id}.csv"
 
 
 def read_cell(results_dir: str | Path | None, run) -> tuple[dict[str, Any], pd.DataFrame | None] | None:

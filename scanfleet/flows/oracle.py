@@ -65,8 +65,10 @@ def _ceiling_path(scene, config, folder: Path | None) -> Path:
 
 
 def results_ceiling_folder(results_dir: str | Path, scene_name: str) -> Path:
-    """Where a results folder keeps a scene's ceilings: <results>/<scene>/ORACLE."""
-    return Path(results_dir) / scene_name / ORACLE_FOLDER
+    """Where a results folder keeps a scene's ceilings: <results>/<scene>/ORACLE, beside its methods' cells."""
+    from scanfleet.run.pipeline import scene_label
+
+    return Path(results_dir) / scene_label(scene_name) / ORACLE_FOLDER
 
 
 def stored_ceiling(scene, config, folder: Path | None = None, results_dir: str | Path | None = None
@@ -116,7 +118,7 @@ def oracle_ceiling(scene_name: str, config, out_dir: str | Path, folder: Path | 
 
 
 def keep_ceiling(scene, config, folder: Path | None, results_dir: str | Path | None, metrics: dict[str, float],
-          run_id: str | None = None) -> None:
+                 run_id: str | None = None) -> None:
     """Write the ceiling to the cache folder and, with results_dir, to the results folder, where it is missing."""
     from scanfleet.store import atomic_write_json
 

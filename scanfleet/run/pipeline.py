@@ -87,11 +87,16 @@ def _versions() -> dict[str, str]:
     return versions
 
 
+def scene_label(scene: str) -> str:
+    """A scene as a file or folder name: a built-in name as it is, a mesh path by its stem ('meshes/office.ply' ->
+    'office'), as the loaded scene is named."""
+    return Path(scene).stem if ("/" in scene or "." in scene) else scene
+
+
 def default_run_id(config: RunConfig) -> str:
     """A run id that is the same for the same config: <scene>-<preset>-r<robots>-s<seed>-<config hash>."""
     digest = hashlib.sha256(json.dumps(run_id_dict(config), sort_keys=True).encode()).hexdigest()[:8]
-    scene = Path(config.scene).stem if ("/" in config.scene or "." in config.scene) else config.scene
-    return f"{scene}-{config.preset}-r{config.robots}-s{config.seed}-{digest}"
+    return f"{scene_label(config.scene)}-{config.preset}-r{config.robots}-s{config.seed}-{digest}"
 
 
 @dataclass

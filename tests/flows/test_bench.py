@@ -409,6 +409,28 @@ def test_a_report_from_the_kept_cells_alone_takes_the_newest_cell_of_each_seed(t
     assert "Paired differences" in Path(report["summary_md"]).read_text()
 
 
+def test_a_user_meshs_cells_are_kept_under_its_stem_and_found_again(tmp_path):
+    """A mesh path as the scene: its cells go to <results>/<stem>/<method>/ (a path joined as it is would have put
+    them beside the mesh, or failed on it once the run was done)."""
+    import open3d as o3d
+
+    from scanfleet.flows.bench import kept_cell_runs
+    from scanfleet.flows.bench_report import cell_path, read_cell, write_cell
+
+    mesh = tmp_path / "meshes" / "office.ply"
+    mesh.parent.mkdir()
+    o3d.io.write_triangle_mesh(str(mesh), o3d.geometry.TriangleMesh.create_box(6.0, 4.0, 2.6))
+    run = sweep_runs([str(mesh)], ["V1"], [0], "smoke")[0]
+    results = tmp_path / "results"
+    assert cell_path(results, run.scene, run.variant, run.run_id) == results / "office" / "V1" / f"{run.run_id}.csv"
+    write_cell(results, run, {"scene": run.scene, "method": "V1", "seed": 0, "run_id": run.run_id, "status": "complete",
+                              "finished_at": "2026-12-23T00:00:00+00:00", "psnr_db": 20.0}, None)
+    assert read_cell(results, run)[0]["psnr_db"] == 20.0
+    found, _ = kept_cell_runs(results, [str(mesh)], ["V1"], None, "smoke")
+    assert [r.run_id for r in found] == [run.run_id]
+    assert not (mesh.parent / "V1").exists()
+
+
 def test_the_bench_command_takes_a_seed_range(tmp_path):
     """`scanfleet bench --seed 0..4` is seeds 0-4 (the form bench/RESULTS.md writes); a reversed range is a clear error."""
     import shutil
