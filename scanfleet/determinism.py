@@ -9,6 +9,11 @@ integration, marching cubes after `canonical_mesh`) and torch (one intra-op thre
 found thread-count independent, and no decision reads a clock (the OR-tools time limit is 0 by default; a
 positive `paths.ortools_time_limit_s` makes tours depend on the machine's speed).
 
+The packaged image models compute with `segment.packaged.threads` threads, one by default
+(`fixed_model_threads`): MobileSAM's embedding depends on torch's thread count in its last bits. The compiled
+rasterizer's backward deals tiles to threads round-robin, not dynamically, so its gradient sums do not depend on
+timing with `gaussians.threads` above one (they did, by one ulp or so, enough to change a run).
+
 What remains: different CPUs (AVX2 against AVX-512 kernels in OpenBLAS, oneDNN and Open3D) or library versions
 round differently, and the closed loop can amplify one rounding change into another trajectory; such a run is
 as different as another run of a nearby layout, so read machine-to-machine differences against the bench's
@@ -31,6 +36,26 @@ def single_blas_thread() -> Iterator[None]:
 
     with threadpool_limits(limits=1, user_api="blas"):
         yield
+
+
+@contextmanager
+def fixed_model_threads(threads: int) -> Iterator[None]:
+    """Within the block, torch and OpenCV compute with `threads` threads, then their old counts return.
+
+    MobileSAM's image embedding differs in its last bits between one and two torch threads (measured: 1e-6 of 0.54),
+    and torch's count is process-wide (the Gaussian stages set theirs), so a model stage that did not set its own
+    would depend on the machine's cores and on which stage ran before it."""
+    import cv2
+    import torch
+
+    torch_before, cv2_before = torch.get_num_threads(), cv2.getNumThreads()
+    torch.set_num_threads(threads)
+    cv2.setNumThreads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(torch_before)
+        cv2.setNumThreads(cv2_before)
 
 
 def deterministic(fn: F) -> F:

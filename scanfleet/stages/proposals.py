@@ -555,7 +555,7 @@ class PackagedProposer:
         if self._predictor is None:
             from scanfleet.models.mobile_sam import MobileSamPredictor, load_mobile_sam
 
-            self._predictor = MobileSamPredictor(self.cfg.encoder_size, load_mobile_sam(self.cfg.threads))
+            self._predictor = MobileSamPredictor(self.cfg.encoder_size, load_mobile_sam())
         return self._predictor
 
     def identity(self) -> str:
@@ -570,7 +570,14 @@ class PackagedProposer:
                            "label_map": sha256_file(TABLE_PATH)}, sort_keys=True, default=str)
 
     def labelled_masks(self, frame: Frame) -> list[LabelledMask]:
-        """The frame's masks with their ScanNet200 label distributions (see the module docstring)."""
+        """The frame's masks with their ScanNet200 label distributions (see the module docstring), computed with
+        `cfg.threads` model threads (one by default), whatever the machine's cores or the last stage's setting."""
+        from scanfleet.determinism import fixed_model_threads
+
+        with fixed_model_threads(self.cfg.threads or 1):
+            return self._labelled_masks(frame)
+
+    def _labelled_masks(self, frame: Frame) -> list[LabelledMask]:
         from scanfleet.models.classifier import classify
         from scanfleet.models.detector import detect
 

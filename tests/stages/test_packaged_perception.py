@@ -163,6 +163,36 @@ def test_the_packaged_proposer_segments_a_rendered_room(vocab):
     assert "packaged" in proposer.identity()
 
 
+@needs_sam
+@needs_models
+def test_the_packaged_models_compute_with_one_thread_whatever_the_process_set(vocab):
+    """MobileSAM's embedding depends on torch's thread count in its last bits, and the count is process-wide: the
+    proposer sets its own (segment.packaged.threads, one by default) and gives the old one back."""
+    import torch
+
+    from scanfleet.stages.proposals import make_proposer
+
+    _, frame = room_frame(96, 64)
+    cfg = SegmentConfig(proposer="packaged", packaged=PackagedProposerConfig(encoder_size=256, grid_points=3))
+    proposer = make_proposer(cfg, vocab)
+    threads = torch.get_num_threads()
+    seen = []
+    real_set_image = proposer.predictor.set_image
+    proposer.predictor.set_image = lambda rgb: (seen.append(torch.get_num_threads()), real_set_image(rgb))[1]
+    try:
+        results = []
+        for before in (2, 1):
+            torch.set_num_threads(before)
+            results.append(proposer.labelled_masks(frame))
+            assert torch.get_num_threads() == before  # given back
+    finally:
+        torch.set_num_threads(threads)
+    assert seen == [1, 1]
+    assert len(results[0]) == len(results[1]) and results[0]
+    for a, b in zip(*results):
+        assert np.array_equal(a.mask, b.mask) and np.array_equal(a.distribution, b.distribution) and a.score == b.score
+
+
 def test_auto_picks_the_sim_detector_only_where_the_scene_gives_labels():
     from scanfleet.stages.proposals import resolve_proposer
 

@@ -37,11 +37,25 @@ CXXFLAGS = ("-O3", "-march=native", "-fopenmp", "-fPIC", "-shared", "-std=c++17"
 CACHE_DIR = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "scanfleet" / "native"
 
 
+def cpu_features() -> str:
+    """What -march=native compiles for: the CPU's feature flags (Linux), else the processor's name."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):  # x86, ARM
+                return " ".join(sorted(line.split(":", 1)[1].split()))
+    except OSError:
+        pass
+    return platform.processor()
+
+
 def source_key() -> str:
-    """12 hex digits naming the build: hash of the source, the flags and the machine architecture."""
+    """12 hex digits naming the build: hash of the source, the flags, the machine architecture and the CPU's
+    features (a library built on another CPU of a shared folder or cluster is never loaded: it could hold
+    instructions this one lacks)."""
     digest = hashlib.sha256(SOURCE.read_bytes())
     digest.update(" ".join(CXXFLAGS).encode())
     digest.update(platform.machine().encode())
+    digest.update(cpu_features().encode())
     return digest.hexdigest()[:12]
 
 

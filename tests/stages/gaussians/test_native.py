@@ -140,6 +140,21 @@ def test_two_threads_give_the_one_thread_result():
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
 
 
+def test_the_backward_with_two_threads_repeats_to_the_last_bit():
+    """Which thread sums which tile must not depend on timing (it did with dynamic scheduling: float32 gradients
+    then differed between two calls in their last bits, enough to change a whole run with gaussians.threads 2)."""
+    params = [p.float() for p in _scene(n=3000, scale_range=(0.02, 0.3))]
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        first = _render_and_grads(params, "cpp")[1]
+        for _ in range(4):
+            again = _render_and_grads(params, "cpp")[1]
+            assert all(torch.equal(a, b) for a, b in zip(first, again))
+    finally:
+        torch.set_num_threads(threads)
+
+
 def test_small_training_run_follows_the_torch_backend():
     """Twenty Adam steps fitting a target image: the cpp and torch backends give the same parameters (float64)."""
     target_params = _scene(n=40, seed=5)

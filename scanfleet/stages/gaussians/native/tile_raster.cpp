@@ -8,9 +8,11 @@
 // transmittance and the number of pairs it visited; the backward walks each tile back to front and
 // recovers T before every pair by dividing by (1 - alpha) (as gsplat does), so nothing per pair is stored.
 //
-// Parallelism: OpenMP over tiles with dynamic scheduling (tiles differ a lot in work); inside a tile the
-// loops run over its pixels and are written to vectorise (SIMD over pixels). The backward accumulates the
-// per-Gaussian gradients in one buffer per thread, reduced at the end: no atomics.
+// Parallelism: OpenMP over tiles; inside a tile the loops run over its pixels and are written to vectorise
+// (SIMD over pixels). The forward schedules tiles dynamically (they differ a lot in work; each writes only its
+// own pixels). The backward accumulates the per-Gaussian gradients in one buffer per thread, reduced at the end
+// in thread order (no atomics), and deals tiles out round-robin (static, 1): which thread adds which tile must
+// not depend on timing, or the float sums, and through them the whole run, would differ between two runs.
 
 #include <algorithm>
 #include <cmath>
@@ -630,7 +632,7 @@ void composite_backward_impl(const TileGrid grid, int64_t v, const T* packed, co
   {
     const int thread = omp_get_thread_num();
     T* grad = thread == 0 ? grad_packed : local.data() + static_cast<size_t>(thread - 1) * v * kPackedWidth;
-#pragma omp for schedule(dynamic, 1)
+#pragma omp for schedule(static, 1)  // not dynamic: the sums must not depend on timing (see the top)
     for (int64_t tile = 0; tile < n_tiles; ++tile) {
       const TileLayout<T> lay(grid, tile);
       constexpr int per_row = kPerRow;
