@@ -1,11 +1,15 @@
-"""Does a run depend on the machine's threads or timing? The same config run in fresh processes under different
-thread settings, compared stage by stage.
+"""Does a run depend on the machine's threads, timing or CPU kernels? The same config run in fresh processes under
+different thread and kernel settings, compared stage by stage.
 
-Run: .venv/bin/python bench/bench_determinism.py [--preset smoke] [--scene studio] [--set key=value ...]
-Runs the config in three subprocesses (A: OMP/MKL/OpenBLAS threads 1 and torch 1; B: the same again, a repeat;
-C: 2 BLAS threads and Open3D on every core, under another process's load if any) with the same seed, then
-compares every stored stage output table (timing columns dropped) in order and prints the first iteration,
-stage and table where two runs differ, and each final metric's largest difference against A.
+Run: .venv/bin/python bench/bench_determinism.py [--preset smoke] [--scene studio] [--variant V6] [--set key=value ...]
+     [--only A,D]
+Runs the config in subprocesses with the same seed (A: OMP/MKL/OpenBLAS threads 1; B: the same again, a repeat;
+C: 2 BLAS threads and Open3D on every core, under another process's load if any; D: A's threads on the kernels of
+an older CPU, which is how two machines' libraries differ: OpenBLAS's Sandy Bridge kernels (AVX, no FMA), NumPy
+without its X86_V3 (AVX2/FMA) loops, PyTorch's non-vectorised ATen kernels and oneDNN capped at SSE4.1; Open3D's
+compiled kernels cannot be switched), then compares every stored stage output table (timing columns dropped) in
+order and prints the first iteration, stage and table where a run differs from A, and each final metric that
+differs, with both values.
 """
 
 from __future__ import annotations
@@ -27,6 +31,9 @@ VARIANTS = {
     "A": {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"},
     "B": {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"},
     "C": {"OMP_NUM_THREADS": "2", "MKL_NUM_THREADS": "2", "OPENBLAS_NUM_THREADS": "2"},
+    "D": {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
+          "OPENBLAS_CORETYPE": "Sandybridge", "NPY_DISABLE_CPU_FEATURES": "X86_V3", "ATEN_CPU_CAPABILITY": "default",
+          "ONEDNN_MAX_CPU_ISA": "SSE41"},
 }
 RUN_SCRIPT = """
 import json, sys
@@ -68,13 +75,23 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="smoke")
     parser.add_argument("--scene", default="studio")
+    parser.add_argument("--variant", default="", help="a variant's overrides (V1, V6, V6-EXPLORE-FIRST ...)")
     parser.add_argument("--set", action="append", default=[], help="config override key=value")
+    parser.add_argument("--only", default=",".join(VARIANTS), help="the settings to run, comma-separated (A always)")
     args = parser.parse_args()
-    overrides = {"scene": args.scene, **dict(kv.split("=", 1) for kv in args.set)}
+    from scanfleet.config import parse_set_options
+    from scanfleet.flows.bench import variant_overrides
+
+    overrides = {"scene": args.scene, **(variant_overrides(args.variant) if args.variant else {}),
+                 **parse_set_options(args.set)}
+    chosen = ["A"] + [n for n in dict.fromkeys(args.only.split(",")) if n and n != "A"]
+    unknown = [n for n in chosen if n not in VARIANTS]
+    if unknown:
+        parser.error(f"unknown settings {', '.join(unknown)}: choose among {', '.join(VARIANTS)}")
     with tempfile.TemporaryDirectory(prefix="determinism-") as folder:
         out = Path(folder)
-        metrics = {name: run_variant(name, args.preset, overrides, out) for name in VARIANTS}
-        for name in ("B", "C"):
+        metrics = {name: run_variant(name, args.preset, overrides, out) for name in chosen}
+        for name in chosen[1:]:
             where = first_difference(out / "A" / "run", out / name / "run")
             print(f"A vs {name} ({VARIANTS[name]}): " + ("every stored stage output identical" if where is None
                                                          else f"first difference at {where}"))
@@ -83,7 +100,8 @@ def main() -> None:
                      and not k.startswith("T_") and k not in ("wall_s",)}
             changed = {k: d for k, d in diffs.items() if d > 0}
             print(f"  final metrics that differ: {len(changed)} of {len(diffs)}"
-                  + "".join(f"\n    {k}: {metrics['A'][k]:.6g} vs {metrics[name][k]:.6g}" for k in sorted(changed)))
+                  + "".join(f"\n    {k}: {metrics['A'][k]:.6g} vs {metrics[name][k]:.6g} (difference {metrics[name][k] - metrics['A'][k]:+.3g})"
+                     for k in sorted(changed)))
 
 
 if __name__ == "__main__":

@@ -12,12 +12,13 @@ positive `paths.ortools_time_limit_s` makes tours depend on the machine's speed)
 The packaged image models compute with `segment.packaged.threads` threads, one by default
 (`fixed_model_threads`): MobileSAM's embedding depends on torch's thread count in its last bits. The compiled
 rasterizer's backward deals tiles to threads round-robin, not dynamically, so its gradient sums do not depend on
-timing with `gaussians.threads` above one (they did, by one ulp or so, enough to change a run).
+timing with `gaussians.threads` above one (they did, in the last bits, which the 3DGS training amplifies).
 
-What remains: different CPUs (AVX2 against AVX-512 kernels in OpenBLAS, oneDNN and Open3D) or library versions
-round differently, and the closed loop can amplify one rounding change into another trajectory; such a run is
-as different as another run of a nearby layout, so read machine-to-machine differences against the bench's
-intervals over seeds (README, Metrics).
+What remains: different CPUs or library versions round differently. Measured with an older CPU's kernels
+(bench_determinism.py's setting D; README, Metrics, "Determinism"): the geometry is exact while the views are the
+same, the 3DGS map's PSNR moves by a few tenths of a dB, and once a reconstruction task moves so does every later
+view; such a run is as different as another run of a nearby layout, so read machine-to-machine differences against
+the bench's intervals over seeds.
 """
 
 from __future__ import annotations
