@@ -201,6 +201,14 @@ def bench_run(scene: str, variant: str, seed: int, config: dict, out_dir: str, r
             **run_sweep_entry(config, out_dir, run_id, rerun_complete)}
 
 
+def keep_run_cell(results_dir: str | Path, out_dir: str | Path, run: SweepRun) -> Path:
+    """Keep a complete run's results cell (its row and quality curve, computed once from its store)."""
+    from scanfleet.flows.bench_report import run_curve
+
+    curve = run_curve(out_dir, run.run_id, run.config["capture"]["view_budget"])
+    return write_cell(results_dir, run, read_run_row(out_dir, run, curve), curve)
+
+
 @task(name="bench_oracle", task_run_name="oracle-{scene}-s{seed}", cache_policy=NO_CACHE, persist_result=False,
       log_prints=False)
 def bench_oracle(scene: str, seed: int, config: dict, out_dir: str, results_dir: str | None = None) -> dict:
@@ -306,6 +314,9 @@ def bench_flow(scenes: list[str], variants: list[str], seeds: list[int], preset:
             outcomes[run.run_id] = _kept(run.run_id)
         elif run_status(out, run.run_id) == "complete" and not rerun_complete:
             outcomes[run.run_id] = _left_alone(run.run_id)
+            if results_dir:  # finished, but the sweep stopped before keeping its cell
+                keep_run_cell(results_dir, out, run)
+                log.info("bench %s: kept the cell of %s, complete in %s before this sweep", name, run.run_id, out)
         else:
             pending.append(run)
     log.info("bench %s: %d runs, %d complete already or kept in the results folder, %d to run", name, len(runs), len(runs) - len(pending), len(pending))
@@ -348,10 +359,7 @@ def bench_flow(scenes: list[str], variants: list[str], seeds: list[int], preset:
                     continue
                 outcomes[run.run_id] = outcome
                 if results_dir:  # kept as it finishes: a sweep stopped later loses nothing done
-                    from scanfleet.flows.bench_report import run_curve
-
-                    curve = run_curve(out, run.run_id, run.config["capture"]["view_budget"])
-                    write_cell(results_dir, run, read_run_row(out, run, curve), curve)
+                    keep_run_cell(results_dir, out, run)
                 log.info("bench %s: run %s %s in %.0f s (%d stages computed, %d reused)", name, run.run_id,
                          outcome["action"], outcome["wall_s"], outcome["stages_recomputed"], outcome["stages_cached"])
     sweep = {"name": name, "scenes": list(scenes), "variants": [_canonical_variant(v) for v in variants],

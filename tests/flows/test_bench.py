@@ -283,6 +283,20 @@ def test_results_cells_are_kept_and_a_sweep_elsewhere_skips_them(smoke_sweep, tm
     assert "## Quality at equal view counts" in markdown and "Recall AUC" in markdown
 
 
+def test_a_complete_run_whose_cell_was_not_kept_gets_it_without_running_again(smoke_sweep):
+    """A sweep stopped between a run's end and the write of its cell: the next sweep keeps the cell from the store."""
+    out, report, _, _ = smoke_sweep
+    cell = sorted((out / "results" / "tiny" / "V1").glob("*.csv"))
+    row = next(c for c in cell if not c.name.endswith(".curve.csv"))
+    before = row.read_text()
+    row.unlink()
+    row.with_suffix(".curve.csv").unlink()
+    again = run_bench("smoke", out, results_dir=out / "results")
+    actions = {(r["scene"], r["variant"]): r["action"] for r in again["runs"]}
+    assert actions[("tiny", "V1")] == "complete already" and set(actions.values()) <= {"complete already", "kept result"}
+    assert row.read_text() == before and row.with_suffix(".curve.csv").is_file()
+
+
 def test_compare_variants_notebook_shows_the_sweeps_summary(smoke_sweep, tmp_path):
     import nbformat
     from nbclient import NotebookClient
