@@ -60,10 +60,6 @@ def _file_name(scene_name: str) -> str:
     return "".join(c if c.isalnum() or c in "-_" else "_" for c in str(scene_name))[:40] or "scene"
 
 
-def _ceiling_path(scene, config, folder: Path | None) -> Path:
-    return (folder or cache_dir()) / f"oracle-{_file_name(scene.name)}-{oracle_key(scene, config)}.json"
-
-
 def results_ceiling_folder(results_dir: str | Path, scene_name: str) -> Path:
     """Where a results folder keeps a scene's ceilings: <results>/<scene>/ORACLE, beside its methods' cells."""
     from scanfleet.run.pipeline import scene_label
@@ -71,18 +67,22 @@ def results_ceiling_folder(results_dir: str | Path, scene_name: str) -> Path:
     return Path(results_dir) / scene_label(scene_name) / ORACLE_FOLDER
 
 
+def _ceiling_paths(scene, config, folder: Path | None, results_dir: str | Path | None) -> list[Path]:
+    """The files a layout's ceiling is kept in: the cache folder's, then (with results_dir) the results folder's."""
+    name = f"oracle-{_file_name(scene.name)}-{oracle_key(scene, config)}.json"  # the key hashes the mesh: once
+    return [target / name for target in _ceiling_folders(scene.name, folder, results_dir)]
+
+
+def _ceiling_folders(scene_name: str, folder: Path | None, results_dir: str | Path | None) -> list[Path]:
+    return [folder or cache_dir()] + ([results_ceiling_folder(results_dir, scene_name)] if results_dir else [])
+
+
 def stored_ceiling(scene, config, folder: Path | None = None, results_dir: str | Path | None = None
                    ) -> dict[str, float] | None:
     """The scene's stored ceiling for these settings (the cache folder first, then the results folder), or None
     when it was never computed."""
-    folders = [folder or cache_dir()]
-    if results_dir:
-        folders.append(results_ceiling_folder(results_dir, scene.name))
-    for candidate in folders:
-        path = _ceiling_path(scene, config, candidate)
-        if path.is_file():
-            return json.loads(path.read_text())["metrics"]
-    return None
+    path = next((p for p in _ceiling_paths(scene, config, folder, results_dir) if p.is_file()), None)
+    return json.loads(path.read_text())["metrics"] if path is not None else None
 
 
 def oracle_ceiling(scene_name: str, config, out_dir: str | Path, folder: Path | None = None, progress: bool = True,
@@ -103,15 +103,15 @@ def oracle_ceiling(scene_name: str, config, out_dir: str | Path, folder: Path | 
     views = oracle_viewpoints(scene, config)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / f"oracle-{scene.name}-{oracle_key(scene, config)}.parquet"
+    run_id = f"oracle-{scene.name}-{oracle_key(scene, config)}"
+    path = out_dir / f"{run_id}.parquet"
     poses = np.stack([viewpoint_to_pose(*vp) for vp in views])
     write_trajectory(path, Trajectory(np.zeros(len(views), int), poses, np.arange(len(views), dtype=np.int64) * 10**8))
     run_config = apply_overrides(config, {"scene": scene_name, "robots": 1, "capture.source": "trajectory",
                                           "capture.trajectory": str(path.resolve()), "capture.view_budget": len(views),
                                           "capture.views_per_iteration": max(config.capture.views_per_iteration, 50)})
     log.info("oracle ceiling of %s: %d views from %d stations", scene.name, len(views), len(views) // (3 * ORACLE_YAWS))
-    summary = run_reconstruction(run_config, out_dir, run_id=f"oracle-{scene.name}-{oracle_key(scene, config)}",
-                                 progress=progress)
+    summary = run_reconstruction(run_config, out_dir, run_id=run_id, progress=progress)
     metrics = {k: float(summary.metrics[k]) for k in CEILING_METRICS if k in summary.metrics}
     keep_ceiling(scene, config, folder, results_dir, metrics, summary.run_id)
     return metrics
@@ -125,9 +125,7 @@ def keep_ceiling(scene, config, folder: Path | None, results_dir: str | Path | N
     run_id = run_id or f"oracle-{scene.name}-{oracle_key(scene, config)}"
     record = {"scene": scene.name, "seed": int(config.seed), "metrics": metrics, "run_id": run_id,
               "views": int(metrics.get("views", 0))}
-    targets = [folder or cache_dir()] + ([results_ceiling_folder(results_dir, scene.name)] if results_dir else [])
-    for target in targets:
-        path = _ceiling_path(scene, config, target)
+    for path in _ceiling_paths(scene, config, folder, results_dir):
         if not path.is_file():
             atomic_write_json(path, record)
 
@@ -135,5 +133,4 @@ def keep_ceiling(scene, config, folder: Path | None, results_dir: str | Path | N
 def has_stored_ceilings(scene_name: str, folder: Path | None = None, results_dir: str | Path | None = None) -> bool:
     """Whether any ceiling of a scene of that name is stored (a cheap check before loading the scene)."""
     pattern = f"oracle-{_file_name(scene_name)}-*.json"
-    folders = [folder or cache_dir()] + ([results_ceiling_folder(results_dir, scene_name)] if results_dir else [])
-    return any(any(Path(f).glob(pattern)) for f in folders)
+    return any(any(Path(f).glob(pattern)) for f in _ceiling_folders(scene_name, folder, results_dir))
