@@ -168,3 +168,7 @@ def test_oracle_ceilings_are_kept_in_the_cache_and_the_results_folder_and_divide
     coarser = build_config("smoke", overrides={"scene": "tiny", **quick, "metrics.oracle_station_spacing": 3.0})
     assert oracle.oracle_key(scene, coarser) != oracle.oracle_key(scene, config)
     assert len(oracle.oracle_viewpoints(scene, coarser)) < len(oracle.oracle_viewpoints(scene, config))
+    # the capture's update size changes its 3DGS map, so it is part of the ceiling's key and layout
+    cadence = {**quick, "capture.views_per_iteration": oracle.ORACLE_VIEWS_PER_ITERATION + 10}
+    assert oracle.oracle_key(scene, build_config("smoke", overrides={"scene": "tiny", **cadence})) != oracle.oracle_key(scene, config)
+    assert len(oracle_layouts(runs + sweep_runs(["tiny"], ["V1"], [0], "smoke", overrides=cadence))) == 2

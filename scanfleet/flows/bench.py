@@ -222,11 +222,13 @@ def bench_oracle(scene: str, seed: int, config: dict, out_dir: str, results_dir:
 
 def oracle_layouts(runs: list[SweepRun]) -> list[SweepRun]:
     """One run per (scene, seed, settings the ceiling depends on): the layouts whose ceiling a sweep needs."""
-    from scanfleet.flows.oracle import SECTIONS
+    from scanfleet.flows.oracle import SECTIONS, oracle_cadence
 
     chosen: dict[tuple, SweepRun] = {}
     for run in runs:
-        settings = json.dumps({k: run.config.get(k) for k in SECTIONS}, sort_keys=True, default=str)
+        settings = json.dumps({**{k: run.config.get(k) for k in SECTIONS},
+                               "views_per_iteration": oracle_cadence(run.config["capture"]["views_per_iteration"])},
+                              sort_keys=True, default=str)
         chosen.setdefault((run.scene, run.seed, settings), run)
     return list(chosen.values())
 

@@ -4,8 +4,9 @@ The exhaustive capture stands at stations on the reachable floor (as the observa
 `metrics.oracle_station_spacing` square, 1 m by default) and looks around: `ORACLE_YAWS` yaws x three pitches (the robot's lowest,
 middle and highest), noise as configured. It runs through the ordinary pipeline as a scripted trajectory of one
 robot (`capture.source='trajectory'`, the budget lifted to every pose), so its TSDF, 3DGS and metrics are made
-exactly as a method's are. Its metrics are stored beside the observable ground truth (`oracle-<scene>-<key>.json`,
-keyed on the mesh and the sensor, robot, TSDF, 3DGS and metrics settings); the bench tables divide each method's
+exactly as a method's are, in updates of `ORACLE_VIEWS_PER_ITERATION` views (or the runs' cadence, where larger).
+Its metrics are stored beside the observable ground truth (`oracle-<scene>-<key>.json`, keyed on the mesh, the
+update size and the sensor, robot, TSDF, 3DGS and metrics settings); the bench tables divide each method's
 recall and PSNR by them. A bench with a results folder also keeps each ceiling there
 (`<results>/<scene>/ORACLE/oracle-<scene>-<key>.json`, committed like the cells), so a ceiling computed on a larger
 machine reaches the tables made on any other.
@@ -28,7 +29,17 @@ ORACLE_YAWS = 8
 """Yaws per station: 45 degrees apart, each seen twice by a 90 degree camera."""
 CEILING_METRICS = ("recall_observable", "accuracy_observable_cm", "completion_observable_cm", "psnr_db",
                    "psnr_observable_db", "views")
+ORACLE_VIEWS_PER_ITERATION = 50
+"""Views per update of the exhaustive capture. Larger updates than a run's make fewer iterations (cheaper) and, measured
+on studio seed 0 (864 views), a higher held-out PSNR: 28.98 dB with 50 views per update against 28.29 with the
+default run's 10, though the smaller updates train more Adam steps per view (6.0 against 2.8); recall 0.986 with both."""
 SECTIONS = ("sensor", "robot", "tsdf", "occupancy", "gaussians", "prune", "metrics", "ingest")
+"""The config sections a ceiling depends on; of the capture section, only the update size (`oracle_cadence`)."""
+
+
+def oracle_cadence(views_per_iteration: int) -> int:
+    """Views per update of the exhaustive capture for runs of this `capture.views_per_iteration`."""
+    return max(int(views_per_iteration), ORACLE_VIEWS_PER_ITERATION)
 
 
 def oracle_viewpoints(scene, config) -> np.ndarray:
@@ -47,7 +58,8 @@ def oracle_viewpoints(scene, config) -> np.ndarray:
 def oracle_key(scene, config) -> str:
     """Cache key of a scene's ceiling: the mesh and the settings that make the capture and its maps."""
     settings = {name: json.loads(config.section_json(name)) for name in SECTIONS if hasattr(config, name)}
-    text = json.dumps({"mesh": mesh_digest(scene), "settings": settings, "yaws": ORACLE_YAWS, "version": 2},
+    text = json.dumps({"mesh": mesh_digest(scene), "settings": settings, "yaws": ORACLE_YAWS, "version": 3,
+                       "views_per_iteration": oracle_cadence(config.capture.views_per_iteration)},
                       sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -109,7 +121,7 @@ def oracle_ceiling(scene_name: str, config, out_dir: str | Path, folder: Path | 
     write_trajectory(path, Trajectory(np.zeros(len(views), int), poses, np.arange(len(views), dtype=np.int64) * 10**8))
     run_config = apply_overrides(config, {"scene": scene_name, "robots": 1, "capture.source": "trajectory",
                                           "capture.trajectory": str(path.resolve()), "capture.view_budget": len(views),
-                                          "capture.views_per_iteration": max(config.capture.views_per_iteration, 50)})
+                                          "capture.views_per_iteration": oracle_cadence(config.capture.views_per_iteration)})
     log.info("oracle ceiling of %s: %d views from %d stations", scene.name, len(views), len(views) // (3 * ORACLE_YAWS))
     summary = run_reconstruction(run_config, out_dir, run_id=run_id, progress=progress)
     metrics = {k: float(summary.metrics[k]) for k in CEILING_METRICS if k in summary.metrics}
