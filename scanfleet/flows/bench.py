@@ -285,8 +285,11 @@ def dask_task_runner(dask_address: str | None = None, n_workers: int = 2, prefec
     env = {"DASK_LOGGING__DISTRIBUTED": "warning"}
     if prefect_api_url:
         env["PREFECT_API_URL"] = prefect_api_url
+    # without a dashboard the scheduler still serves /health on an HTTP port: a free one, not 8787, so a second
+    # bench (or the tests beside one) starts without Dask's "port already in use" warning
     return DaskTaskRunner(cluster_kwargs={"n_workers": int(n_workers), "threads_per_worker": 1, "processes": True,
-                                          "dashboard_address": None, "env": env})
+                                          "dashboard_address": None, "scheduler_kwargs": {"dashboard_address": ":0"},
+                                          "env": env})
 
 
 class BenchRunsFailed(ScanfleetError):

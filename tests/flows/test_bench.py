@@ -534,3 +534,27 @@ def test_ablation_steps_prints_table_one_and_pairs_each_step_on_shared_seeds(tmp
     assert "| V1 | 2 |" in partial.stdout and "| V2 | 1 |" in partial.stdout
     missing = subprocess.run([sys.executable, str(script), str(tmp_path / "nowhere")], capture_output=True, text=True, cwd=repo)
     assert missing.returncode != 0 and "is not a folder" in missing.stderr
+
+
+def test_the_bench_cluster_starts_without_a_port_warning_while_port_8787_is_taken():
+    """Two benches at once (or the tests beside one): the second's scheduler takes a free HTTP port, silently."""
+    import socket
+    import warnings
+
+    from distributed import LocalCluster
+
+    holder = socket.socket()
+    try:
+        holder.bind(("", 8787))
+        holder.listen()
+    except OSError:
+        pass  # something already holds it: the case under test
+    kwargs = {**bench.dask_task_runner(n_workers=1).cluster_kwargs, "processes": False}
+    kwargs.pop("env")  # the worker processes' environment; in-process workers take none
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        cluster = LocalCluster(**kwargs)
+        port = cluster.scheduler.http_server.port
+        cluster.close()
+    holder.close()
+    assert port != 8787 and not [w for w in caught if "already in use" in str(w.message)]
