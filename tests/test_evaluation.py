@@ -172,3 +172,18 @@ def test_oracle_ceilings_are_kept_in_the_cache_and_the_results_folder_and_divide
     cadence = {**quick, "capture.views_per_iteration": oracle.ORACLE_VIEWS_PER_ITERATION + 10}
     assert oracle.oracle_key(scene, build_config("smoke", overrides={"scene": "tiny", **cadence})) != oracle.oracle_key(scene, config)
     assert len(oracle_layouts(runs + sweep_runs(["tiny"], ["V1"], [0], "smoke", overrides=cadence))) == 2
+
+def test_the_ceiling_table_counts_the_seeds_whose_layout_has_a_ceiling():
+    """Ceilings arrive one layout at a time (hours each on a large scene): the table says over how many seeds."""
+    import pandas as pd
+
+    from scanfleet.flows.bench_report import _ceiling_table, aggregate
+
+    per_run = pd.DataFrame({"scene": "studio", "method": "V6", "seed": [0, 1, 2], "status": "complete", "view_budget": 600,
+                            "robots": 4, "recall_observable": [0.95, 0.96, 0.97],
+                            "recall_observable_ceiling": [0.98, 0.99, np.nan],
+                            "recall_observable_of_ceiling": [0.95 / 0.98, 0.96 / 0.99, np.nan]})
+    summary = aggregate(per_run)
+    assert summary.loc[0, "ceiling_seeds"] == 2 and summary.loc[0, "n_seeds"] == 3
+    assert summary.loc[0, "recall_observable_ceiling_mean"] == pytest.approx(0.985)
+    assert "| V6 | 2 of 3 |" in _ceiling_table(summary)

@@ -313,7 +313,9 @@ def aggregate(per_run: pd.DataFrame) -> pd.DataFrame:
         row: dict[str, Any] = {"scene": scene, "method": method, "description": variant_description(method),
                                "n_seeds": len(group), "seeds": " ".join(str(s) for s in group["seed"]),
                                "view_budget": " ".join(str(b) for b in sorted(set(group["view_budget"]))),
-                               "robots": " ".join(str(b) for b in sorted(set(group["robots"])))}
+                               "robots": " ".join(str(b) for b in sorted(set(group["robots"]))),
+                               "ceiling_seeds": int(group["recall_observable_ceiling"].notna().sum())
+                               if "recall_observable_ceiling" in group else 0}
         for key in keys:
             values = group[key].dropna() if key in group else pd.Series(dtype=float)
             mean, half, _ = t_interval(values.astype(float))
@@ -321,7 +323,7 @@ def aggregate(per_run: pd.DataFrame) -> pd.DataFrame:
             row[f"{key}_std"] = float(values.std(ddof=1)) if len(values) > 1 else math.nan
             row[f"{key}_ci95"] = half
         rows.append(row)
-    columns = ["scene", "method", "description", "n_seeds", "seeds", "view_budget", "robots"] + \
+    columns = ["scene", "method", "description", "n_seeds", "seeds", "view_budget", "robots", "ceiling_seeds"] + \
         [f"{k}_{s}" for k in keys for s in ("mean", "std", "ci95")]
     return pd.DataFrame(rows, columns=columns)
 
@@ -436,9 +438,11 @@ def _ceiling_table(summary: pd.DataFrame) -> str | None:
     columns = [c for c in columns if f"{c[0]}_mean" in summary and summary[f"{c[0]}_mean"].notna().any()]
     if not columns or summary.empty:
         return None
-    rows = [[row["method"], str(row["n_seeds"])] + [_format_value(row[f"{k}_mean"], row[f"{k}_ci95"], d)
-                                                    for k, _, d in columns] for _, row in summary.iterrows()]
-    return _markdown_table(["Method", "seeds"] + [h for _, h, _ in columns], rows)
+    # over the seeds whose layout has a stored ceiling, which may be fewer than the method's runs
+    rows = [[row["method"], f"{row['ceiling_seeds']} of {row['n_seeds']}"] +
+            [_format_value(row[f"{k}_mean"], row[f"{k}_ci95"], d) for k, _, d in columns]
+            for _, row in summary.iterrows()]
+    return _markdown_table(["Method", "seeds with a ceiling"] + [h for _, h, _ in columns], rows)
 
 
 def _comparison_label(method: str) -> str:
