@@ -172,6 +172,11 @@ def test_oracle_ceilings_are_kept_in_the_cache_and_the_results_folder_and_divide
     cadence = {**quick, "capture.views_per_iteration": oracle.ORACLE_VIEWS_PER_ITERATION + 10}
     assert oracle.oracle_key(scene, build_config("smoke", overrides={"scene": "tiny", **cadence})) != oracle.oracle_key(scene, config)
     assert len(oracle_layouts(runs + sweep_runs(["tiny"], ["V1"], [0], "smoke", overrides=cadence))) == 2
+    # the refinement (the ceiling's PSNR is the refined map's) and the runs' budget, which scales it, are in the key
+    for changed in ({"refine.steps": 7}, {"capture.view_budget": 13}):
+        other = build_config("smoke", overrides={"scene": "tiny", **quick, **changed})
+        assert oracle.oracle_key(scene, other) != oracle.oracle_key(scene, config)
+    assert oracle.oracle_refine_steps(1000, 2400, 600) == 4000 and oracle.oracle_refine_steps(1000, 300, 600) == 1000
 
 def test_the_ceiling_table_counts_the_seeds_whose_layout_has_a_ceiling():
     """Ceilings arrive one layout at a time (hours each on a large scene): the table says over how many seeds."""

@@ -227,8 +227,8 @@ def oracle_layouts(runs: list[SweepRun]) -> list[SweepRun]:
     chosen: dict[tuple, SweepRun] = {}
     for run in runs:
         settings = json.dumps({**{k: run.config.get(k) for k in SECTIONS},
-                               "views_per_iteration": oracle_cadence(run.config["capture"]["views_per_iteration"])},
-                              sort_keys=True, default=str)
+                               "views_per_iteration": oracle_cadence(run.config["capture"]["views_per_iteration"]),
+                               "view_budget": run.config["capture"]["view_budget"]}, sort_keys=True, default=str)
         chosen.setdefault((run.scene, run.seed, settings), run)
     return list(chosen.values())
 

@@ -4,7 +4,8 @@ The exhaustive capture stands at stations on the reachable floor (as the observa
 `metrics.oracle_station_spacing` square, 1 m by default) and looks around: `ORACLE_YAWS` yaws x three pitches (the robot's lowest,
 middle and highest), noise as configured. It runs through the ordinary pipeline as a scripted trajectory of one
 robot (`capture.source='trajectory'`, the budget lifted to every pose), so its TSDF, 3DGS and metrics are made
-exactly as a method's are, in updates of `ORACLE_VIEWS_PER_ITERATION` views (or the runs' cadence, where larger).
+exactly as a method's are, in updates of `ORACLE_VIEWS_PER_ITERATION` views (or the runs' cadence, where larger), and
+its final 3DGS refinement trains as many steps per frame as a run's (`oracle_refine_steps`).
 Its metrics are stored beside the observable ground truth (`oracle-<scene>-<key>.json`, keyed on the mesh, the
 update size and the sensor, robot, TSDF, 3DGS and metrics settings); the bench tables divide each method's
 recall and PSNR by them. A bench with a results folder also keeps each ceiling there
@@ -33,13 +34,27 @@ ORACLE_VIEWS_PER_ITERATION = 50
 """Views per update of the exhaustive capture. Larger updates than a run's make fewer iterations (cheaper) and, measured
 on studio seed 0 (864 views), a higher held-out PSNR: 28.98 dB with 50 views per update against 28.29 with the
 default run's 10, though the smaller updates train more Adam steps per view (6.0 against 2.8); recall 0.986 with both."""
-SECTIONS = ("sensor", "robot", "tsdf", "occupancy", "gaussians", "prune", "metrics", "ingest")
-"""The config sections a ceiling depends on; of the capture section, only the update size (`oracle_cadence`)."""
+SECTIONS = ("sensor", "robot", "tsdf", "occupancy", "gaussians", "refine", "prune", "metrics", "ingest")
+"""The config sections a ceiling depends on; of the capture section, the update size (`oracle_cadence`) and the
+runs' view budget (`oracle_refine_steps`)."""
 
 
 def oracle_cadence(views_per_iteration: int) -> int:
     """Views per update of the exhaustive capture for runs of this `capture.views_per_iteration`."""
     return max(int(views_per_iteration), ORACLE_VIEWS_PER_ITERATION)
+
+
+def oracle_refine_steps(refine_steps: int, views: int, view_budget: int) -> int:
+    """Final refinement steps of an exhaustive capture of `views` frames: as many per frame as a run of `view_budget`
+    frames gets from `refine_steps`, never fewer. With the runs' 1000 steps over apartment's 2304 frames (0.43
+    visits per frame against a run's 1.7), seed 1's capture scored 25.04 dB, below every method's 600 views."""
+    return int(round(refine_steps * max(1.0, views / max(int(view_budget), 1))))
+
+
+def _capture_settings(config) -> dict:
+    """The capture settings a ceiling depends on, beside SECTIONS."""
+    return {"views_per_iteration": oracle_cadence(config.capture.views_per_iteration),
+            "view_budget": int(config.capture.view_budget)}
 
 
 def oracle_viewpoints(scene, config) -> np.ndarray:
@@ -58,8 +73,8 @@ def oracle_viewpoints(scene, config) -> np.ndarray:
 def oracle_key(scene, config) -> str:
     """Cache key of a scene's ceiling: the mesh and the settings that make the capture and its maps."""
     settings = {name: json.loads(config.section_json(name)) for name in SECTIONS if hasattr(config, name)}
-    text = json.dumps({"mesh": mesh_digest(scene), "settings": settings, "yaws": ORACLE_YAWS, "version": 3,
-                       "views_per_iteration": oracle_cadence(config.capture.views_per_iteration)},
+    text = json.dumps({"mesh": mesh_digest(scene), "settings": settings, "yaws": ORACLE_YAWS, "version": 4,
+                       **_capture_settings(config)},
                       sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -121,7 +136,9 @@ def oracle_ceiling(scene_name: str, config, out_dir: str | Path, folder: Path | 
     write_trajectory(path, Trajectory(np.zeros(len(views), int), poses, np.arange(len(views), dtype=np.int64) * 10**8))
     run_config = apply_overrides(config, {"scene": scene_name, "robots": 1, "capture.source": "trajectory",
                                           "capture.trajectory": str(path.resolve()), "capture.view_budget": len(views),
-                                          "capture.views_per_iteration": oracle_cadence(config.capture.views_per_iteration)})
+                                          "capture.views_per_iteration": oracle_cadence(config.capture.views_per_iteration),
+                                          "refine.steps": oracle_refine_steps(config.refine.steps, len(views),
+                                                                              config.capture.view_budget)})
     log.info("oracle ceiling of %s: %d views from %d stations", scene.name, len(views), len(views) // (3 * ORACLE_YAWS))
     summary = run_reconstruction(run_config, out_dir, run_id=run_id, progress=progress)
     metrics = {k: float(summary.metrics[k]) for k in CEILING_METRICS if k in summary.metrics}

@@ -336,7 +336,7 @@ def dask_cluster():
 
 def test_oracle_ceilings_run_on_the_workers_beside_the_runs_and_are_kept_with_the_cells(tmp_path):
     from scanfleet.datasets.scenes import load_scene
-    from scanfleet.flows.oracle import ORACLE_FOLDER, oracle_cadence, oracle_viewpoints
+    from scanfleet.flows.oracle import ORACLE_FOLDER, oracle_cadence, oracle_refine_steps, oracle_viewpoints
 
     quick = {**KILL_SWEEP["overrides"], "metrics.oracle_station_spacing": 2.0}  # a handful of stations
     report = run_bench("smoke", tmp_path / "runs", n_workers=2, scenes=["tiny"], variants=["V1"], seeds=[0],
@@ -349,6 +349,9 @@ def test_oracle_ceilings_run_on_the_workers_beside_the_runs_and_are_kept_with_th
     assert record["views"] == len(oracle_viewpoints(load_scene("tiny"), config)) and 0.5 < record["metrics"]["recall_observable"] <= 1
     captures = list((tmp_path / "runs" / "oracle").glob("oracle-tiny-*/iter_*"))  # in updates of 50 views
     assert len(captures) == math.ceil(record["views"] / oracle_cadence(config.capture.views_per_iteration)) > 0
+    manifest = json.loads(next((tmp_path / "runs" / "oracle").glob("oracle-tiny-*/manifest.json")).read_text())
+    assert manifest["config"]["refine"]["steps"] == oracle_refine_steps(config.refine.steps, record["views"],
+                                                                        config.capture.view_budget)
     per_run = pd.read_csv(report["runs_csv"])
     assert 0 < per_run.loc[0, "recall_observable_of_ceiling"] <= 1.05  # a 24-view run against a capture of every station
     assert "## Against the oracle ceiling" in Path(report["summary_md"]).read_text()
