@@ -560,7 +560,10 @@ def summary_markdown(name: str, sweep: dict[str, Any], summary: pd.DataFrame, pe
                   "The ceiling is what an exhaustive capture with the same sensor and map settings reaches on the same "
                   "layout (24 views at stations on the reachable floor, `metrics.oracle_station_spacing` apart, 1 m by "
                   "default; `scanfleet.flows.oracle`); each value "
-                  "is a method's over the ceiling of its seed's layout, then averaged.", ""] + ceiling_parts
+                  "is a method's over the ceiling of its seed's layout, then averaged. Recall's ceiling bounds the "
+                  "methods; the capture's PSNR does not with the default 3DGS settings (on apartment seed 1 it is below "
+                  "most methods' 600 views, bench/RESULTS.md), so a PSNR ratio above 1 is the map's training, not the "
+                  "views.", ""] + ceiling_parts
     paired_parts = []
     for scene in scenes:
         for reference in REFERENCE_METHODS:
