@@ -178,6 +178,7 @@ def test_oracle_ceilings_are_kept_in_the_cache_and_the_results_folder_and_divide
         assert oracle.oracle_key(scene, other) != oracle.oracle_key(scene, config)
     assert oracle.oracle_refine_steps(1000, 2400, 600) == 4000 and oracle.oracle_refine_steps(1000, 300, 600) == 1000
 
+
 def test_the_ceiling_table_counts_the_seeds_whose_layout_has_a_ceiling():
     """Ceilings arrive one layout at a time (hours each on a large scene): the table says over how many seeds."""
     import pandas as pd

@@ -222,13 +222,11 @@ def bench_oracle(scene: str, seed: int, config: dict, out_dir: str, results_dir:
 
 def oracle_layouts(runs: list[SweepRun]) -> list[SweepRun]:
     """One run per (scene, seed, settings the ceiling depends on): the layouts whose ceiling a sweep needs."""
-    from scanfleet.flows.oracle import SECTIONS, oracle_cadence
+    from scanfleet.flows.oracle import ceiling_settings
 
     chosen: dict[tuple, SweepRun] = {}
     for run in runs:
-        settings = json.dumps({**{k: run.config.get(k) for k in SECTIONS},
-                               "views_per_iteration": oracle_cadence(run.config["capture"]["views_per_iteration"]),
-                               "view_budget": run.config["capture"]["view_budget"]}, sort_keys=True, default=str)
+        settings = json.dumps(ceiling_settings(config_from_dict(run.config)), sort_keys=True)
         chosen.setdefault((run.scene, run.seed, settings), run)
     return list(chosen.values())
 

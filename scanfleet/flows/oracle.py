@@ -6,8 +6,8 @@ middle and highest), noise as configured. It runs through the ordinary pipeline 
 robot (`capture.source='trajectory'`, the budget lifted to every pose), so its TSDF, 3DGS and metrics are made
 exactly as a method's are, in updates of `ORACLE_VIEWS_PER_ITERATION` views (or the runs' cadence, where larger), and
 its final 3DGS refinement trains as many steps per frame as a run's (`oracle_refine_steps`).
-Its metrics are stored beside the observable ground truth (`oracle-<scene>-<key>.json`, keyed on the mesh, the
-update size and the sensor, robot, TSDF, 3DGS and metrics settings); the bench tables divide each method's
+Its metrics are stored beside the observable ground truth (`oracle-<scene>-<key>.json`, keyed on the mesh and
+`ceiling_settings`); the bench tables divide each method's
 recall and PSNR by them. A bench with a results folder also keeps each ceiling there
 (`<results>/<scene>/ORACLE/oracle-<scene>-<key>.json`, committed like the cells), so a ceiling computed on a larger
 machine reaches the tables made on any other.
@@ -51,9 +51,10 @@ def oracle_refine_steps(refine_steps: int, views: int, view_budget: int) -> int:
     return int(round(refine_steps * max(1.0, views / max(int(view_budget), 1))))
 
 
-def _capture_settings(config) -> dict:
-    """The capture settings a ceiling depends on, beside SECTIONS."""
-    return {"views_per_iteration": oracle_cadence(config.capture.views_per_iteration),
+def ceiling_settings(config) -> dict:
+    """The settings a layout's ceiling depends on: the SECTIONS, the capture's update size and the runs' view budget."""
+    return {"settings": {name: json.loads(config.section_json(name)) for name in SECTIONS if hasattr(config, name)},
+            "views_per_iteration": oracle_cadence(config.capture.views_per_iteration),
             "view_budget": int(config.capture.view_budget)}
 
 
@@ -72,9 +73,7 @@ def oracle_viewpoints(scene, config) -> np.ndarray:
 
 def oracle_key(scene, config) -> str:
     """Cache key of a scene's ceiling: the mesh and the settings that make the capture and its maps."""
-    settings = {name: json.loads(config.section_json(name)) for name in SECTIONS if hasattr(config, name)}
-    text = json.dumps({"mesh": mesh_digest(scene), "settings": settings, "yaws": ORACLE_YAWS, "version": 4,
-                       **_capture_settings(config)},
+    text = json.dumps({"mesh": mesh_digest(scene), "yaws": ORACLE_YAWS, "version": 4, **ceiling_settings(config)},
                       sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
