@@ -131,7 +131,7 @@ def test_curve_arithmetic():
 
 
 def test_oracle_ceilings_are_kept_in_the_cache_and_the_results_folder_and_divide_the_bench_values(tmp_path, monkeypatch):
-    """Storage and lookup of ceilings (the capture itself runs in tests/flows/test_bench.py, on the bench's workers)."""
+    """Storage and lookup of ceilings (the captures themselves run in tests/flows/test_bench.py, on the bench's workers)."""
     import pandas as pd
 
     from scanfleet.flows import oracle
@@ -139,20 +139,30 @@ def test_oracle_ceilings_are_kept_in_the_cache_and_the_results_folder_and_divide
     from scanfleet.flows.bench_report import add_ceiling_columns
 
     monkeypatch.setenv("SCANFLEET_CACHE_DIR", str(tmp_path / "cache"))
-    quick = {"gaussians.enabled": False, "metrics.oracle_station_spacing": 2.0}
+    quick = {"metrics.oracle_station_spacing": 2.0}
     config = build_config("smoke", overrides={"scene": "tiny", **quick})
     scene = load_scene("tiny")
     results = tmp_path / "results"
     runs = sweep_runs(["tiny"], ["V1", "V2"], [0], "smoke", overrides=quick)
     assert len(oracle_layouts(runs)) == 1 and len(missing_ceilings(runs, str(results))) == 1  # one layout, no ceiling
+    assert oracle.captures_needed(config) == ("geometry", "image")
     assert oracle.stored_ceiling(scene, config, results_dir=results) is None
-    ceiling = {"recall_observable": 0.9, "psnr_db": 30.0, "views": 48.0}
-    oracle.keep_ceiling(scene, config, None, results, ceiling)  # what oracle_ceiling writes after its capture
-    assert oracle.stored_ceiling(scene, config) == ceiling and missing_ceilings(runs, str(results)) == []
-    assert len(list((results / "tiny" / oracle.ORACLE_FOLDER).glob("oracle-tiny-*.json"))) == 1
+    # what oracle_ceiling writes after the geometry capture (one stored before the image capture has a PSNR of its own)
+    oracle.keep_capture(scene, config, "geometry", None, results, {"recall_observable": 0.9, "psnr_db": 25.0, "views": 48.0})
+    assert oracle.stored_ceiling(scene, config) is None and len(missing_ceilings(runs, str(results))) == 1
+    assert oracle.stored_ceiling(scene, config, partial=True) == {"recall_observable": 0.9, "views": 48.0,
+                                                                  "psnr_three_pitches_db": 25.0}
     per_run = pd.DataFrame([{"run_id": runs[0].run_id, "status": "complete", "recall_observable": 0.45, "psnr_db": 27.0}])
+    assert add_ceiling_columns(per_run, runs[:1])  # recall against the geometry capture, no PSNR ceiling yet
+    assert per_run.loc[0, "recall_observable_of_ceiling"] == pytest.approx(0.5) and "psnr_db_of_ceiling" not in per_run
+    oracle.keep_capture(scene, config, "image", None, results, {"psnr_db": 30.0, "psnr_observable_db": 31.0, "views": 16.0})
+    ceiling = {"recall_observable": 0.9, "views": 48.0, "psnr_three_pitches_db": 25.0, "psnr_db": 30.0,
+               "psnr_observable_db": 31.0, "image_views": 16.0}
+    assert oracle.stored_ceiling(scene, config) == ceiling and missing_ceilings(runs, str(results)) == []
+    kept = sorted(p.name for p in (results / "tiny" / oracle.ORACLE_FOLDER).iterdir())
+    assert len(kept) == 2 and kept[0].startswith("oracle-image-tiny-") and kept[1].startswith("oracle-tiny-")
+    per_run = per_run[["run_id", "status", "recall_observable", "psnr_db"]].copy()
     assert add_ceiling_columns(per_run, runs[:1])
-    assert per_run.loc[0, "recall_observable_of_ceiling"] == pytest.approx(0.5)
     assert per_run.loc[0, "psnr_db_of_ceiling"] == pytest.approx(0.9)
 
     # another machine: an empty cache and the committed results folder
@@ -165,6 +175,20 @@ def test_oracle_ceilings_are_kept_in_the_cache_and_the_results_folder_and_divide
     assert oracle.oracle_ceiling("tiny", config, tmp_path / "runs", progress=False, results_dir=results) == ceiling
     assert oracle.stored_ceiling(scene, config) == ceiling  # read from the results folder (no capture), cached here
     assert not (tmp_path / "runs").exists()
+    # without a 3DGS map there is no PSNR to bound: the geometry capture is the whole ceiling
+    no_splats = build_config("smoke", overrides={"scene": "tiny", **quick, "gaussians.enabled": False})
+    assert oracle.captures_needed(no_splats) == ("geometry",)
+    oracle.keep_capture(scene, no_splats, "geometry", None, None, {"recall_observable": 0.8, "views": 48.0})
+    assert oracle.stored_ceiling(scene, no_splats) == {"recall_observable": 0.8, "views": 48.0}
+    # the image capture: one pitch, the middle of the held-out views' range, within the robot's limits
+    assert oracle.image_pitch_deg(config) == pytest.approx(-5.0)
+    assert oracle.image_pitch_deg(build_config("smoke", overrides={"robot.pitch_min_deg": 0.0})) == pytest.approx(0.0)
+    image_views = oracle.oracle_viewpoints(scene, config, "image")
+    assert np.allclose(image_views[:, 4], np.radians(-5.0))
+    assert 3 * len(image_views) == len(oracle.oracle_viewpoints(scene, config))
+    assert oracle.oracle_key(scene, config, "image") != oracle.oracle_key(scene, config)
+    with pytest.raises(ValueError, match="geometry, image"):
+        oracle.oracle_key(scene, config, "everything")
     coarser = build_config("smoke", overrides={"scene": "tiny", **quick, "metrics.oracle_station_spacing": 3.0})
     assert oracle.oracle_key(scene, coarser) != oracle.oracle_key(scene, config)
     assert len(oracle.oracle_viewpoints(scene, coarser)) < len(oracle.oracle_viewpoints(scene, config))
@@ -192,4 +216,4 @@ def test_the_ceiling_table_counts_the_seeds_whose_layout_has_a_ceiling():
     summary = aggregate(per_run)
     assert summary.loc[0, "ceiling_seeds"] == 2 and summary.loc[0, "n_seeds"] == 3
     assert summary.loc[0, "recall_observable_ceiling_mean"] == pytest.approx(0.985)
-    assert "| V6 | 2 of 3 |" in _ceiling_table(summary)
+    assert "| V6 | 2 of 3 | 0 of 3 |" in _ceiling_table(summary)

@@ -268,7 +268,7 @@ def add_ceiling_columns(per_run: pd.DataFrame, runs: list, results_dir: str | Pa
         key = (run.scene, int(config.seed))
         if key not in scenes:
             scenes[key] = load_scene(run.scene, seed=config.seed)
-        ceiling = stored_ceiling(scenes[key], config, results_dir=results_dir)
+        ceiling = stored_ceiling(scenes[key], config, results_dir=results_dir, partial=True)  # recall before PSNR
         if ceiling is None:
             continue
         found = True
@@ -315,7 +315,9 @@ def aggregate(per_run: pd.DataFrame) -> pd.DataFrame:
                                "view_budget": " ".join(str(b) for b in sorted(set(group["view_budget"]))),
                                "robots": " ".join(str(b) for b in sorted(set(group["robots"]))),
                                "ceiling_seeds": int(group["recall_observable_ceiling"].notna().sum())
-                               if "recall_observable_ceiling" in group else 0}
+                               if "recall_observable_ceiling" in group else 0,
+                               "psnr_ceiling_seeds": int(group["psnr_db_ceiling"].notna().sum())
+                               if "psnr_db_ceiling" in group else 0}
         for key in keys:
             values = group[key].dropna() if key in group else pd.Series(dtype=float)
             mean, half, _ = t_interval(values.astype(float))
@@ -323,7 +325,8 @@ def aggregate(per_run: pd.DataFrame) -> pd.DataFrame:
             row[f"{key}_std"] = float(values.std(ddof=1)) if len(values) > 1 else math.nan
             row[f"{key}_ci95"] = half
         rows.append(row)
-    columns = ["scene", "method", "description", "n_seeds", "seeds", "view_budget", "robots", "ceiling_seeds"] + \
+    columns = ["scene", "method", "description", "n_seeds", "seeds", "view_budget", "robots", "ceiling_seeds",
+               "psnr_ceiling_seeds"] + \
         [f"{k}_{s}" for k in keys for s in ("mean", "std", "ci95")]
     return pd.DataFrame(rows, columns=columns)
 
@@ -438,11 +441,13 @@ def _ceiling_table(summary: pd.DataFrame) -> str | None:
     columns = [c for c in columns if f"{c[0]}_mean" in summary and summary[f"{c[0]}_mean"].notna().any()]
     if not columns or summary.empty:
         return None
-    # over the seeds whose layout has a stored ceiling, which may be fewer than the method's runs
-    rows = [[row["method"], f"{row['ceiling_seeds']} of {row['n_seeds']}"] +
+    # over the seeds whose layout has a stored capture, which may be fewer than the method's runs
+    rows = [[row["method"], f"{row['ceiling_seeds']} of {row['n_seeds']}",
+             f"{row.get('psnr_ceiling_seeds', 0)} of {row['n_seeds']}"] +
             [_format_value(row[f"{k}_mean"], row[f"{k}_ci95"], d) for k, _, d in columns]
             for _, row in summary.iterrows()]
-    return _markdown_table(["Method", "seeds with a ceiling"] + [h for _, h, _ in columns], rows)
+    return _markdown_table(["Method", "seeds with a recall ceiling", "with a PSNR ceiling"] + [h for _, h, _ in columns],
+                           rows)
 
 
 def _comparison_label(method: str) -> str:
@@ -557,13 +562,13 @@ def summary_markdown(name: str, sweep: dict[str, Any], summary: pd.DataFrame, pe
             ceiling_parts += [f"### {scene}", "", table, ""]
     if ceiling_parts:
         lines += ["## Against the oracle ceiling", "",
-                  "The ceiling is what an exhaustive capture with the same sensor and map settings reaches on the same "
-                  "layout (24 views at stations on the reachable floor, `metrics.oracle_station_spacing` apart, 1 m by "
-                  "default; `scanfleet.flows.oracle`); each value "
-                  "is a method's over the ceiling of its seed's layout, then averaged. Recall's ceiling bounds the "
-                  "methods; the capture's PSNR does not with the default 3DGS settings (on apartment seed 1 it is below "
-                  "most methods' 600 views, bench/RESULTS.md), so a PSNR ratio above 1 is the map's training, not the "
-                  "views.", ""] + ceiling_parts
+                  "The ceiling is what exhaustive captures with the same sensor and map settings reach on the same "
+                  "layout, from stations on the reachable floor (`metrics.oracle_station_spacing` apart, 1 m by "
+                  "default; `scanfleet.flows.oracle`): recall's from 8 yaws at the robot's lowest, middle and highest "
+                  "pitch, PSNR's from 8 yaws at the middle of the held-out views' pitch range (the three-pitch "
+                  "capture is no PSNR ceiling: on apartment seed 1 it scored below most methods' 600 views, "
+                  "bench/RESULTS.md). Each value is a method's over the ceiling of its seed's layout, then averaged.",
+                  ""] + ceiling_parts
     paired_parts = []
     for scene in scenes:
         for reference in REFERENCE_METHODS:

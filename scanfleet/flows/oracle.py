@@ -1,16 +1,23 @@
 """Oracle ceiling per scene: the metrics an exhaustive capture reaches with the same sensor and map settings.
 
 The exhaustive capture stands at stations on the reachable floor (as the observable ground truth's, one per
-`metrics.oracle_station_spacing` square, 1 m by default) and looks around: `ORACLE_YAWS` yaws x three pitches (the robot's lowest,
-middle and highest), noise as configured. It runs through the ordinary pipeline as a scripted trajectory of one
-robot (`capture.source='trajectory'`, the budget lifted to every pose), so its TSDF, 3DGS and metrics are made
-exactly as a method's are, in updates of `ORACLE_VIEWS_PER_ITERATION` views (or the runs' cadence, where larger), and
-its final 3DGS refinement trains as many steps per frame as a run's (`oracle_refine_steps`).
-Its metrics are stored beside the observable ground truth (`oracle-<scene>-<key>.json`, keyed on the mesh and
-`ceiling_settings`); the bench tables divide each method's
-recall and PSNR by them. A bench with a results folder also keeps each ceiling there
-(`<results>/<scene>/ORACLE/oracle-<scene>-<key>.json`, committed like the cells), so a ceiling computed on a larger
-machine reaches the tables made on any other.
+`metrics.oracle_station_spacing` square, 1 m by default) and looks around with `ORACLE_YAWS` yaws, noise as configured.
+It runs through the ordinary pipeline as a scripted trajectory of one robot (`capture.source='trajectory'`, the budget
+lifted to every pose), so its maps and metrics are made exactly as a method's are, in updates of
+`ORACLE_VIEWS_PER_ITERATION` views (or the runs' cadence, where larger). A ceiling is two such captures:
+
+- the **geometry capture** (recall, accuracy, completion) at three pitches, the robot's lowest, middle and highest,
+  so that the floor beside the robot and the tops of furniture are seen; its 3DGS map is not trained, since the
+  TSDF and the metrics on its mesh do not depend on it;
+- the **image capture** (held-out PSNR) at one pitch, the middle of the held-out views' range (`image_pitch_deg`),
+  whose final 3DGS refinement trains as many steps per frame as a run's (`oracle_refine_steps`). The three-pitch
+  capture is no PSNR ceiling: on apartment seed 1 it scored 25.91 dB, below most methods' 600 views (up to 27.51),
+  while the middle pitch alone (a third of the views) scored 28.12 (bench/RESULTS.md).
+
+Each capture's metrics are stored beside the observable ground truth (`oracle-<scene>-<key>.json` and
+`oracle-image-<scene>-<key>.json`, keyed on the mesh and `ceiling_settings`); the bench tables divide each method's
+recall and PSNR by them. A bench with a results folder also keeps each there (`<results>/<scene>/ORACLE/`, committed
+like the cells), so a ceiling computed on a larger machine reaches the tables made on any other.
 """
 
 from __future__ import annotations
@@ -30,6 +37,11 @@ ORACLE_YAWS = 8
 """Yaws per station: 45 degrees apart, each seen twice by a 90 degree camera."""
 CEILING_METRICS = ("recall_observable", "accuracy_observable_cm", "completion_observable_cm", "psnr_db",
                    "psnr_observable_db", "views")
+"""The metrics a capture's record keeps (a geometry capture has no PSNR; those stored before the image capture have
+their three-pitch PSNR, kept in the merged ceiling as `psnr_three_pitches_db`)."""
+GEOMETRY_METRICS = ("recall_observable", "accuracy_observable_cm", "completion_observable_cm", "views")
+IMAGE_METRICS = ("psnr_db", "psnr_observable_db")
+CAPTURES = ("geometry", "image")
 ORACLE_VIEWS_PER_ITERATION = 50
 """Views per update of the exhaustive capture. Larger updates than a run's make fewer iterations (cheaper) and, measured
 on studio seed 0 (864 views), a higher held-out PSNR: 28.98 dB with 50 views per update against 28.29 with the
@@ -58,23 +70,45 @@ def ceiling_settings(config) -> dict:
             "view_budget": int(config.capture.view_budget)}
 
 
-def oracle_viewpoints(scene, config) -> np.ndarray:
-    """(N, 5) x, y, z, yaw, pitch of the exhaustive capture (stations x yaws x pitches)."""
+def image_pitch_deg(config) -> float:
+    """Pitch of the image capture (degrees): the middle of the held-out views' range, within the robot's limits."""
+    from scanfleet.evaluation.views import PITCH_RANGE_DEG
+
+    return float(np.clip(np.mean(PITCH_RANGE_DEG), config.robot.pitch_min_deg, config.robot.pitch_max_deg))
+
+
+def oracle_viewpoints(scene, config, capture: str = "geometry") -> np.ndarray:
+    """(N, 5) x, y, z, yaw, pitch of an exhaustive capture (stations x yaws x pitches): the geometry capture's three
+    pitches or the image capture's one (`image_pitch_deg`)."""
     from dataclasses import replace
 
+    _check_capture(capture)
     stations = reachable_stations(scene, replace(ObservableSettings.from_config(config),
                                                  station_spacing=config.metrics.oracle_station_spacing))
-    pitches = np.radians(np.unique([config.robot.pitch_min_deg, (config.robot.pitch_min_deg + config.robot.pitch_max_deg) / 2,
-                                    config.robot.pitch_max_deg]))
+    if capture == "image":
+        pitches = np.radians([image_pitch_deg(config)])
+    else:
+        pitches = np.radians(np.unique([config.robot.pitch_min_deg,
+                                        (config.robot.pitch_min_deg + config.robot.pitch_max_deg) / 2,
+                                        config.robot.pitch_max_deg]))
     yaws = np.arange(ORACLE_YAWS) * 2 * np.pi / ORACLE_YAWS
     rows = [(x, y, z, yaw, pitch) for x, y, z in stations for pitch in pitches for yaw in yaws]
     return np.asarray(rows, dtype=float).reshape(-1, 5)
 
 
-def oracle_key(scene, config) -> str:
-    """Cache key of a scene's ceiling: the mesh and the settings that make the capture and its maps."""
-    text = json.dumps({"mesh": mesh_digest(scene), "yaws": ORACLE_YAWS, "version": 4, **ceiling_settings(config)},
-                      sort_keys=True)
+def _check_capture(capture: str) -> None:
+    if capture not in CAPTURES:
+        raise ValueError(f"an exhaustive capture is one of {', '.join(CAPTURES)}, not {capture!r}")
+
+
+def oracle_key(scene, config, capture: str = "geometry") -> str:
+    """Cache key of a scene's capture: the mesh and the settings that make the capture and its maps (the geometry
+    capture's is the version-4 key of the single capture before it, whose geometry it reproduces)."""
+    _check_capture(capture)
+    fields = {"mesh": mesh_digest(scene), "yaws": ORACLE_YAWS, "version": 4, **ceiling_settings(config)}
+    if capture == "image":
+        fields.update(version=1, capture="image", pitch_deg=image_pitch_deg(config))
+    text = json.dumps(fields, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -93,9 +127,20 @@ def results_ceiling_folder(results_dir: str | Path, scene_name: str) -> Path:
     return Path(results_dir) / scene_label(scene_name) / ORACLE_FOLDER
 
 
-def _ceiling_paths(scene, config, folder: Path | None, results_dir: str | Path | None) -> list[Path]:
-    """The files a layout's ceiling is kept in: the cache folder's, then (with results_dir) the results folder's."""
-    name = f"oracle-{_file_name(scene.name)}-{oracle_key(scene, config)}.json"  # the key hashes the mesh: once
+def captures_needed(config) -> tuple[str, ...]:
+    """The captures a ceiling of these settings is made of: the geometry capture, and the image capture where runs
+    train a 3DGS map (`gaussians.enabled`)."""
+    return CAPTURES if config.gaussians.enabled else ("geometry",)
+
+
+def _capture_id(scene, config, capture: str) -> str:
+    prefix = "oracle" if capture == "geometry" else "oracle-image"
+    return f"{prefix}-{_file_name(scene.name)}-{oracle_key(scene, config, capture)}"  # the key hashes the mesh
+
+
+def _capture_paths(scene, config, capture: str, folder: Path | None, results_dir: str | Path | None) -> list[Path]:
+    """The files a layout's capture is kept in: the cache folder's, then (with results_dir) the results folder's."""
+    name = f"{_capture_id(scene, config, capture)}.json"
     return [target / name for target in _ceiling_folders(scene.name, folder, results_dir)]
 
 
@@ -103,62 +148,95 @@ def _ceiling_folders(scene_name: str, folder: Path | None, results_dir: str | Pa
     return [folder or cache_dir()] + ([results_ceiling_folder(results_dir, scene_name)] if results_dir else [])
 
 
-def stored_ceiling(scene, config, folder: Path | None = None, results_dir: str | Path | None = None
+def stored_capture(scene, config, capture: str, folder: Path | None = None, results_dir: str | Path | None = None
                    ) -> dict[str, float] | None:
-    """The scene's stored ceiling for these settings (the cache folder first, then the results folder), or None
-    when it was never computed."""
-    path = next((p for p in _ceiling_paths(scene, config, folder, results_dir) if p.is_file()), None)
+    """One capture's stored metrics for these settings (the cache folder first, then the results folder), or None."""
+    path = next((p for p in _capture_paths(scene, config, capture, folder, results_dir) if p.is_file()), None)
     return json.loads(path.read_text())["metrics"] if path is not None else None
+
+
+def merge_ceiling(geometry: dict[str, float] | None, image: dict[str, float] | None) -> dict[str, float]:
+    """A layout's ceiling: the geometry capture's recall, accuracy, completion and views, the image capture's PSNRs
+    and views (`image_views`), and a geometry capture's own three-pitch PSNR where it has one."""
+    ceiling: dict[str, float] = {}
+    if geometry:
+        ceiling.update({k: geometry[k] for k in GEOMETRY_METRICS if k in geometry})
+        if "psnr_db" in geometry:
+            ceiling["psnr_three_pitches_db"] = geometry["psnr_db"]
+    if image:
+        ceiling.update({k: image[k] for k in IMAGE_METRICS if k in image})
+        ceiling["image_views"] = image.get("views", 0.0)
+    return ceiling
+
+
+def stored_ceiling(scene, config, folder: Path | None = None, results_dir: str | Path | None = None,
+                   partial: bool = False) -> dict[str, float] | None:
+    """The layout's stored ceiling for these settings (merge_ceiling of its captures), or None until every capture of
+    captures_needed is stored; with partial, whatever captures are stored (None when none is)."""
+    parts = {capture: stored_capture(scene, config, capture, folder, results_dir) for capture in captures_needed(config)}
+    stored = [p for p in parts.values() if p is not None]
+    if not stored or (not partial and len(stored) < len(parts)):
+        return None
+    return merge_ceiling(parts.get("geometry"), parts.get("image"))
 
 
 def oracle_ceiling(scene_name: str, config, out_dir: str | Path, folder: Path | None = None, progress: bool = True,
                    results_dir: str | Path | None = None) -> dict[str, float]:
-    """Run the exhaustive capture of a scene (or read its stored result) and return the ceiling metrics; with
-    results_dir, the ceiling is also kept there (a stored one found only there is copied to the cache)."""
-    from scanfleet.config import apply_overrides
+    """Run the exhaustive captures of a layout that are not stored yet and return its ceiling (merge_ceiling); with
+    results_dir, each capture is also kept there (one stored only there is copied to the cache)."""
     from scanfleet.datasets.scenes import load_scene
+
+    scene = load_scene(scene_name, seed=config.seed)
+    parts = {}
+    for capture in captures_needed(config):
+        metrics = stored_capture(scene, config, capture, folder, results_dir)
+        if metrics is None:
+            metrics = _run_capture(scene_name, scene, config, capture, Path(out_dir), progress)
+        keep_capture(scene, config, capture, folder, results_dir, metrics)
+        parts[capture] = metrics
+    return merge_ceiling(parts.get("geometry"), parts.get("image"))
+
+
+def _run_capture(scene_name: str, scene, config, capture: str, out_dir: Path, progress: bool) -> dict[str, float]:
+    """One exhaustive capture through the ordinary pipeline; its metrics (CEILING_METRICS it has)."""
+    from scanfleet.config import apply_overrides
     from scanfleet.datasets.trajectory import Trajectory, write_trajectory
     from scanfleet.geometry import viewpoint_to_pose
     from scanfleet.run.pipeline import run_reconstruction
 
-    scene = load_scene(scene_name, seed=config.seed)
-    stored = stored_ceiling(scene, config, folder, results_dir)
-    if stored is not None:
-        keep_ceiling(scene, config, folder, results_dir, stored)
-        return stored
-    views = oracle_viewpoints(scene, config)
-    out_dir = Path(out_dir)
+    views = oracle_viewpoints(scene, config, capture)
     out_dir.mkdir(parents=True, exist_ok=True)
-    run_id = f"oracle-{scene.name}-{oracle_key(scene, config)}"
+    run_id = _capture_id(scene, config, capture)
     path = out_dir / f"{run_id}.parquet"
     poses = np.stack([viewpoint_to_pose(*vp) for vp in views])
     write_trajectory(path, Trajectory(np.zeros(len(views), int), poses, np.arange(len(views), dtype=np.int64) * 10**8))
-    run_config = apply_overrides(config, {"scene": scene_name, "robots": 1, "capture.source": "trajectory",
-                                          "capture.trajectory": str(path.resolve()), "capture.view_budget": len(views),
-                                          "capture.views_per_iteration": oracle_cadence(config.capture.views_per_iteration),
-                                          "refine.steps": oracle_refine_steps(config.refine.steps, len(views),
-                                                                              config.capture.view_budget)})
-    log.info("oracle ceiling of %s: %d views from %d stations", scene.name, len(views), len(views) // (3 * ORACLE_YAWS))
-    summary = run_reconstruction(run_config, out_dir, run_id=run_id, progress=progress)
-    metrics = {k: float(summary.metrics[k]) for k in CEILING_METRICS if k in summary.metrics}
-    keep_ceiling(scene, config, folder, results_dir, metrics, summary.run_id)
-    return metrics
+    overrides = {"scene": scene_name, "robots": 1, "capture.source": "trajectory",
+                 "capture.trajectory": str(path.resolve()), "capture.view_budget": len(views),
+                 "capture.views_per_iteration": oracle_cadence(config.capture.views_per_iteration)}
+    if capture == "geometry":
+        overrides["gaussians.enabled"] = False  # the TSDF and its mesh's metrics do not depend on the 3DGS map
+    else:
+        overrides["refine.steps"] = oracle_refine_steps(config.refine.steps, len(views), config.capture.view_budget)
+    pitches = len(np.unique(views[:, 4]))
+    log.info("oracle %s capture of %s: %d views from %d stations at %d pitch(es)", capture, scene.name, len(views),
+             len(views) // (pitches * ORACLE_YAWS), pitches)
+    summary = run_reconstruction(apply_overrides(config, overrides), out_dir, run_id=run_id, progress=progress)
+    return {k: float(summary.metrics[k]) for k in CEILING_METRICS if k in summary.metrics}
 
 
-def keep_ceiling(scene, config, folder: Path | None, results_dir: str | Path | None, metrics: dict[str, float],
-                 run_id: str | None = None) -> None:
-    """Write the ceiling to the cache folder and, with results_dir, to the results folder, where it is missing."""
+def keep_capture(scene, config, capture: str, folder: Path | None, results_dir: str | Path | None,
+                 metrics: dict[str, float]) -> None:
+    """Write a capture's metrics to the cache folder and, with results_dir, to the results folder, where missing."""
     from scanfleet.store import atomic_write_json
 
-    run_id = run_id or f"oracle-{scene.name}-{oracle_key(scene, config)}"
-    record = {"scene": scene.name, "seed": int(config.seed), "metrics": metrics, "run_id": run_id,
-              "views": int(metrics.get("views", 0))}
-    for path in _ceiling_paths(scene, config, folder, results_dir):
+    record = {"scene": scene.name, "seed": int(config.seed), "capture": capture, "metrics": metrics,
+              "run_id": _capture_id(scene, config, capture), "views": int(metrics.get("views", 0))}
+    for path in _capture_paths(scene, config, capture, folder, results_dir):
         if not path.is_file():
             atomic_write_json(path, record)
 
 
 def has_stored_ceilings(scene_name: str, folder: Path | None = None, results_dir: str | Path | None = None) -> bool:
-    """Whether any ceiling of a scene of that name is stored (a cheap check before loading the scene)."""
-    pattern = f"oracle-{_file_name(scene_name)}-*.json"
-    return any(any(Path(f).glob(pattern)) for f in _ceiling_folders(scene_name, folder, results_dir))
+    """Whether any capture of a scene of that name is stored (a cheap check before loading the scene)."""
+    patterns = [f"oracle-{_file_name(scene_name)}-*.json", f"oracle-image-{_file_name(scene_name)}-*.json"]
+    return any(any(Path(f).glob(p)) for f in _ceiling_folders(scene_name, folder, results_dir) for p in patterns)

@@ -338,22 +338,28 @@ def test_oracle_ceilings_run_on_the_workers_beside_the_runs_and_are_kept_with_th
     from scanfleet.datasets.scenes import load_scene
     from scanfleet.flows.oracle import ORACLE_FOLDER, oracle_cadence, oracle_refine_steps, oracle_viewpoints
 
-    quick = {**KILL_SWEEP["overrides"], "metrics.oracle_station_spacing": 2.0}  # a handful of stations
+    # a handful of stations; a small 3DGS map, so that the image capture runs as well
+    quick = {"capture.view_budget": 24, "metrics.oracle_station_spacing": 2.0, "refine.steps": 20,
+             "gaussians.steps": 5, "gaussians.steps_per_new_frame": 0.5, "gaussians.image_downscale": 4}
     report = run_bench("smoke", tmp_path / "runs", n_workers=2, scenes=["tiny"], variants=["V1"], seeds=[0],
                        overrides=quick, results_dir=tmp_path / "results", oracle=True, name="ceiling")
     assert not report["failed"] and [r["status"] for r in report["runs"]] == ["complete"]
-    kept = list((tmp_path / "results" / "tiny" / ORACLE_FOLDER).glob("oracle-tiny-*.json"))
-    assert len(kept) == 1
-    record = json.loads(kept[0].read_text())
+    folder = tmp_path / "results" / "tiny" / ORACLE_FOLDER
+    geometry, image = (json.loads(p.read_text()) for p in [*folder.glob("oracle-tiny-*.json"), *folder.glob("oracle-image-tiny-*.json")])
     config = build_config("smoke", overrides={"scene": "tiny", **quick})
-    assert record["views"] == len(oracle_viewpoints(load_scene("tiny"), config)) and 0.5 < record["metrics"]["recall_observable"] <= 1
+    assert geometry["views"] == len(oracle_viewpoints(load_scene("tiny"), config)) and 0.5 < geometry["metrics"]["recall_observable"] <= 1
+    assert "psnr_db" not in geometry["metrics"] and image["metrics"]["psnr_db"] > 10
+    assert image["views"] == len(oracle_viewpoints(load_scene("tiny"), config, "image")) == geometry["views"] // 3
     captures = list((tmp_path / "runs" / "oracle").glob("oracle-tiny-*/iter_*"))  # in updates of 50 views
-    assert len(captures) == math.ceil(record["views"] / oracle_cadence(config.capture.views_per_iteration)) > 0
+    assert len(captures) == math.ceil(geometry["views"] / oracle_cadence(config.capture.views_per_iteration)) > 0
     manifest = json.loads(next((tmp_path / "runs" / "oracle").glob("oracle-tiny-*/manifest.json")).read_text())
-    assert manifest["config"]["refine"]["steps"] == oracle_refine_steps(config.refine.steps, record["views"],
+    assert manifest["config"]["gaussians"]["enabled"] is False  # the geometry capture trains no 3DGS map
+    manifest = json.loads(next((tmp_path / "runs" / "oracle").glob("oracle-image-tiny-*/manifest.json")).read_text())
+    assert manifest["config"]["refine"]["steps"] == oracle_refine_steps(config.refine.steps, image["views"],
                                                                         config.capture.view_budget)
     per_run = pd.read_csv(report["runs_csv"])
     assert 0 < per_run.loc[0, "recall_observable_of_ceiling"] <= 1.05  # a 24-view run against a capture of every station
+    assert per_run.loc[0, "psnr_db_of_ceiling"] > 0
     assert "## Against the oracle ceiling" in Path(report["summary_md"]).read_text()
 
 
