@@ -217,3 +217,15 @@ def test_the_ceiling_table_counts_the_seeds_whose_layout_has_a_ceiling():
     assert summary.loc[0, "ceiling_seeds"] == 2 and summary.loc[0, "n_seeds"] == 3
     assert summary.loc[0, "recall_observable_ceiling_mean"] == pytest.approx(0.985)
     assert "| V6 | 2 of 3 | 0 of 3 |" in _ceiling_table(summary)
+
+
+def test_the_geometry_capture_may_skip_the_3dgs_map_since_nothing_upstream_of_the_tsdf_reads_it():
+    """The geometry capture (a fixed trajectory: its views are no stage's output) trains no 3DGS map."""
+    from scanfleet.run import dag
+
+    upstream, grown = {"update_tsdf"}, True
+    while grown:
+        sources = {source for source, target, _, _ in dag.edges() if target in upstream}
+        grown = not sources <= upstream
+        upstream |= sources
+    assert upstream == {"ingest", "update_tsdf"}
