@@ -232,7 +232,8 @@ def oracle_layouts(runs: list[SweepRun]) -> list[SweepRun]:
 
 
 def missing_ceilings(runs: list[SweepRun], results_dir: str | None) -> list[SweepRun]:
-    """Of oracle_layouts(runs), those whose ceiling is stored neither in the cache nor in the results folder."""
+    """Of oracle_layouts(runs), those with a capture of their ceiling (`oracle.captures_needed`) stored neither in the
+    cache nor in the results folder."""
     from scanfleet.datasets.scenes import load_scene
     from scanfleet.flows.oracle import stored_ceiling
 
@@ -327,8 +328,8 @@ def bench_flow(scenes: list[str], variants: list[str], seeds: list[int], preset:
     # on the workers with the runs, the longest first, since one capture costs several runs
     ceilings = missing_ceilings(runs, results_dir) if oracle else []
     if oracle:
-        log.info("bench %s: %d layout ceilings to compute, %d stored already", name, len(ceilings),
-                 len(oracle_layouts(runs)) - len(ceilings))
+        log.info("bench %s: %d layout ceilings to complete (of their two captures, one already stored is not run "
+                 "again), %d complete already", name, len(ceilings), len(oracle_layouts(runs)) - len(ceilings))
     failures: dict[str, str] = {}
     if pending or ceilings:
         from prefect.futures import as_completed
