@@ -201,6 +201,14 @@ def test_oracle_ceilings_are_kept_in_the_cache_and_the_results_folder_and_divide
         other = build_config("smoke", overrides={"scene": "tiny", **quick, **changed})
         assert oracle.oracle_key(scene, other) != oracle.oracle_key(scene, config)
     assert oracle.oracle_refine_steps(1000, 2400, 600) == 4000 and oracle.oracle_refine_steps(1000, 300, 600) == 1000
+    # the image capture trains no less than any run in all: 60 updates of 10 views (40 + 20 steps each) and 1000
+    defaults = build_config("default", overrides={"scene": "tiny"})
+    assert oracle.run_training_steps(defaults) == 60 * 60 + 1000
+    # 288 views in updates of 50: five of 140 steps and one of 116 (38 views), so 3784 refinement steps make 4600
+    assert oracle.image_refine_steps(defaults, 288) == 4600 - (5 * 140 + 116) == 3784
+    assert oracle.image_refine_steps(defaults, 3000) == oracle.oracle_refine_steps(1000, 3000, 600) == 5000  # per frame
+    assert oracle.oracle_key(scene, build_config("smoke", overrides={"scene": "tiny", **quick, "capture.views_per_iteration": 20}),
+                             "image") != oracle.oracle_key(scene, config, "image")
 
 
 def test_the_ceiling_table_counts_the_seeds_whose_layout_has_a_ceiling():

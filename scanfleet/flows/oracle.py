@@ -10,9 +10,10 @@ lifted to every pose), so its maps and metrics are made exactly as a method's ar
   so that the floor beside the robot and the tops of furniture are seen; its 3DGS map is not trained, since the
   TSDF and the metrics on its mesh do not depend on it;
 - the **image capture** (held-out PSNR) at one pitch, the middle of the held-out views' range (`image_pitch_deg`),
-  whose final 3DGS refinement trains as many steps per frame as a run's (`oracle_refine_steps`). The three-pitch
-  capture is no PSNR ceiling: on apartment seed 1 it scored 25.91 dB, below most methods' 600 views (up to 27.51),
-  while the middle pitch alone (a third of the views) scored 28.12 (bench/RESULTS.md).
+  whose final 3DGS refinement trains as many steps per frame as a run's, and at least as many in all
+  (`image_refine_steps`). The three-pitch capture is no PSNR ceiling: on apartment seed 1 it scored 25.91 dB,
+  below most methods' 600 views (up to 27.51), while the middle pitch alone (a third of the views) scored 27.85
+  (bench/RESULTS.md).
 
 Each capture's metrics are stored beside the observable ground truth (`oracle-<scene>-<key>.json` and
 `oracle-image-<scene>-<key>.json`, keyed on the mesh and `ceiling_settings`); the bench tables divide each method's
@@ -47,8 +48,8 @@ ORACLE_VIEWS_PER_ITERATION = 50
 on studio seed 0 (864 views), a higher held-out PSNR: 28.98 dB with 50 views per update against 28.29 with the
 default run's 10, though the smaller updates train more Adam steps per view (6.0 against 2.8); recall 0.986 with both."""
 SECTIONS = ("sensor", "robot", "tsdf", "occupancy", "gaussians", "refine", "prune", "metrics", "ingest")
-"""The config sections a ceiling depends on; of the capture section, the update size (`oracle_cadence`) and the
-runs' view budget (`oracle_refine_steps`)."""
+"""The config sections a ceiling depends on; of the capture section, the update size (`oracle_cadence`), the runs'
+view budget (`oracle_refine_steps`) and, for the image capture, the runs' update size (`run_training_steps`)."""
 
 
 def oracle_cadence(views_per_iteration: int) -> int:
@@ -61,6 +62,32 @@ def oracle_refine_steps(refine_steps: int, views: int, view_budget: int) -> int:
     frames gets from `refine_steps`, never fewer. With the runs' 1000 steps over apartment's 2304 frames (0.43
     visits per frame against a run's 1.7), seed 1's capture scored 25.04 dB, below every method's 600 views."""
     return int(round(refine_steps * max(1.0, views / max(int(view_budget), 1))))
+
+
+def _online_steps(gaussians, views: int, views_per_update: int) -> int:
+    """Adam steps of the online 3DGS updates of `views` frames taken `views_per_update` at a time."""
+    from scanfleet.stages.gaussians.update import update_steps
+
+    full, rest = divmod(int(views), max(int(views_per_update), 1))
+    return full * update_steps(gaussians, views_per_update) + (update_steps(gaussians, rest) if rest else 0)
+
+
+def run_training_steps(config) -> int:
+    """An upper bound on the 3DGS Adam steps of a run of these settings: its final refinement and one online update
+    per `capture.views_per_iteration` views of the budget (4600 at the defaults). Runs update less often than that
+    (planned ones 4-12 times for 600 views on the default sweep, 2400-2700 steps)."""
+    return int(config.refine.steps) + _online_steps(config.gaussians, config.capture.view_budget,
+                                                    config.capture.views_per_iteration)
+
+
+def image_refine_steps(config, views: int) -> int:
+    """Final refinement steps of an image capture of `views` frames: as many per frame as a run's
+    (`oracle_refine_steps`), and enough that its training in all is no less than any run's (`run_training_steps`).
+    With 1000 steps, studio seed 0's 288 views trained 1816 steps in all and scored 28.99 dB, below the best method's
+    29.25; with 3760 (4600 in all), 29.71."""
+    online = _online_steps(config.gaussians, views, oracle_cadence(config.capture.views_per_iteration))
+    return max(oracle_refine_steps(config.refine.steps, views, config.capture.view_budget),
+               run_training_steps(config) - online)
 
 
 def ceiling_settings(config) -> dict:
@@ -107,7 +134,8 @@ def oracle_key(scene, config, capture: str = "geometry") -> str:
     _check_capture(capture)
     fields = {"mesh": mesh_digest(scene), "yaws": ORACLE_YAWS, "version": 4, **ceiling_settings(config)}
     if capture == "image":
-        fields.update(version=1, capture="image", pitch_deg=image_pitch_deg(config))
+        fields.update(version=2, capture="image", pitch_deg=image_pitch_deg(config),
+                      run_views_per_iteration=int(config.capture.views_per_iteration))  # in run_training_steps
     text = json.dumps(fields, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -216,7 +244,7 @@ def _run_capture(scene_name: str, scene, config, capture: str, out_dir: Path, pr
     if capture == "geometry":
         overrides["gaussians.enabled"] = False  # the TSDF and its mesh's metrics do not depend on the 3DGS map
     else:
-        overrides["refine.steps"] = oracle_refine_steps(config.refine.steps, len(views), config.capture.view_budget)
+        overrides["refine.steps"] = image_refine_steps(config, len(views))
     pitches = len(np.unique(views[:, 4]))
     log.info("oracle %s capture of %s: %d views from %d stations at %d pitch(es)", capture, scene.name, len(views),
              len(views) // (pitches * ORACLE_YAWS), pitches)

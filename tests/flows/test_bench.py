@@ -336,7 +336,7 @@ def dask_cluster():
 
 def test_oracle_ceilings_run_on_the_workers_beside_the_runs_and_are_kept_with_the_cells(tmp_path):
     from scanfleet.datasets.scenes import load_scene
-    from scanfleet.flows.oracle import ORACLE_FOLDER, oracle_cadence, oracle_refine_steps, oracle_viewpoints
+    from scanfleet.flows.oracle import ORACLE_FOLDER, image_refine_steps, oracle_cadence, oracle_viewpoints
 
     # a handful of stations; a small 3DGS map, so that the image capture runs as well
     quick = {"capture.view_budget": 24, "metrics.oracle_station_spacing": 2.0, "refine.steps": 20,
@@ -355,8 +355,7 @@ def test_oracle_ceilings_run_on_the_workers_beside_the_runs_and_are_kept_with_th
     manifest = json.loads(next((tmp_path / "runs" / "oracle").glob("oracle-tiny-*/manifest.json")).read_text())
     assert manifest["config"]["gaussians"]["enabled"] is False  # the geometry capture trains no 3DGS map
     manifest = json.loads(next((tmp_path / "runs" / "oracle").glob("oracle-image-tiny-*/manifest.json")).read_text())
-    assert manifest["config"]["refine"]["steps"] == oracle_refine_steps(config.refine.steps, image["views"],
-                                                                        config.capture.view_budget)
+    assert manifest["config"]["refine"]["steps"] == image_refine_steps(config, image["views"])
     per_run = pd.read_csv(report["runs_csv"])
     assert 0 < per_run.loc[0, "recall_observable_of_ceiling"] <= 1.05  # a 24-view run against a capture of every station
     assert per_run.loc[0, "psnr_db_of_ceiling"] > 0
