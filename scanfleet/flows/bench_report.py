@@ -565,9 +565,10 @@ def summary_markdown(name: str, sweep: dict[str, Any], summary: pd.DataFrame, pe
                   "The ceiling is what exhaustive captures with the same sensor and map settings reach on the same "
                   "layout, from stations on the reachable floor (`metrics.oracle_station_spacing` apart, 1 m by "
                   "default; `scanfleet.flows.oracle`): recall's from 8 yaws at the robot's lowest, middle and highest "
-                  "pitch, PSNR's from 8 yaws at the middle of the held-out views' pitch range (the three-pitch "
-                  "capture is no PSNR ceiling: on apartment seed 1 it scored below most methods' 600 views, "
-                  "bench/RESULTS.md). Each value is a method's over the ceiling of its seed's layout, then averaged.",
+                  "pitch, PSNR's from 8 yaws at the middle of the held-out views' pitch range, its 3DGS map trained "
+                  "no less than any run's (the three-pitch capture is no PSNR ceiling: on apartment seed 1 it scored "
+                  "below most methods' 600 views, bench/RESULTS.md). Each value is a method's over the ceiling of its "
+                  "seed's layout, then averaged.",
                   ""] + ceiling_parts
     paired_parts = []
     for scene in scenes:
