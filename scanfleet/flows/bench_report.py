@@ -303,6 +303,11 @@ def _aggregated_keys(per_run: pd.DataFrame) -> list[str]:
     return list(dict.fromkeys(keys))
 
 
+def _seeds_with(group: pd.DataFrame, column: str) -> int:
+    """How many of a method's runs have a value in `column` (a stored ceiling, for instance)."""
+    return int(group[column].notna().sum()) if column in group else 0
+
+
 def aggregate(per_run: pd.DataFrame) -> pd.DataFrame:
     """Per scene and method over the complete runs: n_seeds, then the mean, std (ddof=1) and 95 % t-interval
     half-width (`_ci95`) over seeds of each metric."""
@@ -314,10 +319,8 @@ def aggregate(per_run: pd.DataFrame) -> pd.DataFrame:
                                "n_seeds": len(group), "seeds": " ".join(str(s) for s in group["seed"]),
                                "view_budget": " ".join(str(b) for b in sorted(set(group["view_budget"]))),
                                "robots": " ".join(str(b) for b in sorted(set(group["robots"]))),
-                               "ceiling_seeds": int(group["recall_observable_ceiling"].notna().sum())
-                               if "recall_observable_ceiling" in group else 0,
-                               "psnr_ceiling_seeds": int(group["psnr_db_ceiling"].notna().sum())
-                               if "psnr_db_ceiling" in group else 0}
+                               "ceiling_seeds": _seeds_with(group, "recall_observable_ceiling"),
+                               "psnr_ceiling_seeds": _seeds_with(group, "psnr_db_ceiling")}
         for key in keys:
             values = group[key].dropna() if key in group else pd.Series(dtype=float)
             mean, half, _ = t_interval(values.astype(float))
@@ -443,7 +446,7 @@ def _ceiling_table(summary: pd.DataFrame) -> str | None:
         return None
     # over the seeds whose layout has a stored capture, which may be fewer than the method's runs
     rows = [[row["method"], f"{row['ceiling_seeds']} of {row['n_seeds']}",
-             f"{row.get('psnr_ceiling_seeds', 0)} of {row['n_seeds']}"] +
+             f"{row['psnr_ceiling_seeds']} of {row['n_seeds']}"] +
             [_format_value(row[f"{k}_mean"], row[f"{k}_ci95"], d) for k, _, d in columns]
             for _, row in summary.iterrows()]
     return _markdown_table(["Method", "seeds with a recall ceiling", "with a PSNR ceiling"] + [h for _, h, _ in columns],

@@ -36,12 +36,11 @@ log = logging.getLogger(__name__)
 
 ORACLE_YAWS = 8
 """Yaws per station: 45 degrees apart, each seen twice by a 90 degree camera."""
-CEILING_METRICS = ("recall_observable", "accuracy_observable_cm", "completion_observable_cm", "psnr_db",
-                   "psnr_observable_db", "views")
-"""The metrics a capture's record keeps (a geometry capture has no PSNR; those stored before the image capture have
-their three-pitch PSNR, kept in the merged ceiling as `psnr_three_pitches_db`)."""
 GEOMETRY_METRICS = ("recall_observable", "accuracy_observable_cm", "completion_observable_cm", "views")
 IMAGE_METRICS = ("psnr_db", "psnr_observable_db")
+CEILING_METRICS = GEOMETRY_METRICS + IMAGE_METRICS
+"""The metrics a capture's record keeps (a geometry capture has no PSNR; those stored before the image capture have
+their three-pitch PSNR, kept in the merged ceiling as `psnr_three_pitches_db`)."""
 CAPTURES = ("geometry", "image")
 ORACLE_VIEWS_PER_ITERATION = 50
 """Views per update of the exhaustive capture. Larger updates than a run's make fewer iterations (cheaper) and, measured
