@@ -795,7 +795,7 @@ class GaussianUpdateConfig:
     steps_per_new_frame: float = 2.0
     """Extra Adam steps per new frame of the update, on top of `steps`: make run's updates of ~120 new frames train
     280 steps (40 before, a third of a visit per frame), an update of a few frames stays near 40. Measured on make
-    run's 600 views replayed as a fixed capture (bench/RESULTS.md, 3DGS): 23.85 dB held-out PSNR with 40 steps,
+    run's 600 views replayed as a fixed capture (README, "3D Gaussian splatting"): 23.85 dB held-out PSNR with 40 steps,
     24.90 with 2 per frame and keyframe_sample 64 (25.15 with seed_pixel_stride 2 besides)."""
     frames_per_step: int = 1
     """Frames rendered (and their losses summed) per Adam step."""
