@@ -544,6 +544,21 @@ def test_ablation_steps_prints_table_one_and_pairs_each_step_on_shared_seeds(tmp
     assert missing.returncode != 0 and "is not a folder" in missing.stderr
 
 
+def test_target_table_prints_the_full_methods_paired_differences_per_scene(tmp_path):
+    """bench/target_table.py on studio's committed report gives the row bench/RESULTS.md quotes (bold where the paired
+    interval excludes zero); a method without runs reads n/a; a missing runs.csv is a clear error."""
+    repo = Path(__file__).resolve().parents[2]
+    script = repo / "bench" / "target_table.py"
+    runs = repo / "bench" / "results" / "studio_ceiling" / "runs.csv"
+    done = subprocess.run([sys.executable, str(script), str(runs), "--method", "V6", "--method", "V9"],
+                          capture_output=True, text=True, cwd=repo, check=True)
+    assert "| difference | studio recall | studio PSNR (dB) |" in done.stdout
+    assert "| V6 - V1 | **+0.033 ± 0.007** | +0.42 ± 0.61 |" in done.stdout
+    assert "| V9 - ACAMS | n/a | n/a |" in done.stdout
+    missing = subprocess.run([sys.executable, str(script), str(tmp_path / "runs.csv")], capture_output=True, text=True, cwd=repo)
+    assert missing.returncode != 0 and "no such runs.csv" in missing.stderr
+
+
 def test_the_bench_cluster_starts_without_a_port_warning_while_port_8787_is_taken():
     """Two benches at once (or the tests beside one): the second's scheduler takes a free HTTP port, silently."""
     import socket
