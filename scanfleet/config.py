@@ -106,6 +106,11 @@ class CaptureConfig:
     """Views per robot grouped into one iteration of a scripted capture."""
     view_budget: int = 600
     """Maximum number of views over all robots in a run."""
+    stall_iterations: int = 3
+    """Stop an autonomous run ("no progress") once this many iterations in a row plan only views the fleet has taken
+    already (`scanfleet.run.planning.repeats_taken_views`); 0 never stops. A reconstruction task whose uncertainty does
+    not fall would otherwise keep one robot retaking one image until the budget is spent: studio seed 4 with the
+    packaged models spent 100 iterations so, one view each, and its 3DGS map, overfit to that view, lost 8 dB."""
     sweep_spacing: float = 1.0
     """Distance in metres between sweep stations along a room's waypoints."""
     sweep_yaw_steps: int = 4
@@ -124,6 +129,7 @@ class CaptureConfig:
         _require(self.source != "trajectory" or bool(self.trajectory), "capture.source='trajectory' needs capture.trajectory=FILE (or --trajectory FILE)")
         _require(self.views_per_iteration >= 1, "capture.views_per_iteration must be at least 1")
         _require(self.view_budget >= 1, "capture.view_budget must be at least 1")
+        _require(self.stall_iterations >= 0, "capture.stall_iterations must be 0 (never stop) or a number of iterations")
         _require(self.sweep_spacing > 0.05, "capture.sweep_spacing must be above 0.05 m")
         _require(self.sweep_yaw_steps >= 1, "capture.sweep_yaw_steps must be at least 1")
         _require(len(self.sweep_pitches_deg) >= 1 and all(-80 <= p <= 80 for p in self.sweep_pitches_deg),
@@ -1336,8 +1342,11 @@ class RunConfig:
 
 # Fields added after results cells were kept (bench/results/), with their defaults: a config holding one of them at its
 # default gets the run id it had before the field existed (`run_id_dict`), so a sweep continues from its kept cells.
+# capture.stall_iterations changes a run only once it stalls: of the 251 cells kept after the meshing fix one did
+# (111 iterations where the others take 1-12), and that cell was removed and made again with the stop.
 DIGEST_NEUTRAL_DEFAULTS: dict[str, Any] = {"modes.share": "tasks", "capture.start_layout": "spread",
-                                           "prune.cadence": "iteration", "metrics.oracle_station_spacing": 1.0}
+                                           "prune.cadence": "iteration", "metrics.oracle_station_spacing": 1.0,
+                                           "capture.stall_iterations": 3}
 
 
 def run_id_dict(config: "RunConfig") -> dict[str, Any]:

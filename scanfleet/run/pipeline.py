@@ -45,7 +45,8 @@ from scanfleet.run.perception import (GaussianState, SemanticState, gaussians_fr
                                       prune_due, prune_stage, save_view_pairs, segment_stage, segmentation_available,
                                       segmentation_metrics, update_gaussians_stage, update_tsdf_stage)
 from scanfleet.run.planning import (PLANNER_STAGES, PlannerState, assign_modes_stage, budget_views, cluster_stage,
-                                    generate_tasks_stage, plan_paths_stage, planning_time_rows, robot_states, robots_table)
+                                    generate_tasks_stage, plan_paths_stage, planning_time_rows, repeats_taken_views,
+                                    robot_states, robots_table, viewpoint_array)
 from scanfleet.run.refinement import last_gaussians, refine_gaussians_stage
 from scanfleet.stages.occupancy import OccupancyGrid
 from scanfleet.stages.tsdf import mesh_to_tables
@@ -171,6 +172,9 @@ class _RunState:
     previous_gaussians: StageOutputs | None = None
     previous_update: StageOutputs | None = None
     frames_at_last_prune: int = 0
+    taken_views: list[np.ndarray] = field(default_factory=list)
+    """Each iteration's views as (n, 5) x, y, z, yaw, pitch: what the stall check compares the planned views with."""
+    stalled_iterations: int = 0
     stop_reason: str = ""
     progress: RunProgress | None = None
 
@@ -297,12 +301,19 @@ class _Iteration:
         st.robots = planned.table("robots")
         remaining = config.capture.view_budget - st.frame_index
         next_views = budget_views(planned.table("next_views"), remaining)
+        st.taken_views.append(viewpoint_array(self.viewpoints))
+        repeats = repeats_taken_views(viewpoint_array(next_views), np.concatenate(st.taken_views))
+        st.stalled_iterations = st.stalled_iterations + 1 if repeats else 0
+        stall_limit = config.capture.stall_iterations
         if generated.table("tasks").num_rows == 0:
             st.stop_reason = "no task left: exploration complete"
         elif remaining <= 0:
             st.stop_reason = f"view budget of {config.capture.view_budget} views spent"
         elif next_views.num_rows == 0:
             st.stop_reason = "the planner found no reachable task"
+        elif stall_limit and st.stalled_iterations >= stall_limit:
+            st.stop_reason = (f"no progress: {stall_limit} iterations in a row planned only views already taken (tasks "
+                              "whose uncertainty does not fall; capture.stall_iterations)")
         else:
             self.ctx.capture.set_views(self.iteration + 1, next_views)
 

@@ -454,6 +454,31 @@ def planning_time_rows(iteration: int, outputs: list[StageOutputs]) -> list[dict
     return [{"iteration": iteration, "stage": name, "wall_s": seconds, "cache_hit": hits[name]} for name, seconds in sums.items()]
 
 
+STALL_POSITION_M = 0.05
+"""A planned view within this distance of a view already taken (and within STALL_ANGLE_DEG of its yaw and pitch) adds
+no new image: the renderer (or the robot) would give the same frame again."""
+STALL_ANGLE_DEG = 5.0
+
+
+def viewpoint_array(views: pa.Table) -> np.ndarray:
+    """(n, 5) x, y, z (m), yaw, pitch (rad) of a viewpoints table."""
+    return np.stack([views[c].to_numpy().astype(float) for c in ("x", "y", "z", "yaw", "pitch")], axis=1) \
+        if views.num_rows else np.zeros((0, 5))
+
+
+def repeats_taken_views(planned: np.ndarray, taken: np.ndarray, position_m: float = STALL_POSITION_M,
+                        angle_deg: float = STALL_ANGLE_DEG) -> bool:
+    """Whether every planned view ((n, 5), as `viewpoint_array`) lies within position_m and angle_deg (yaw, wrapped, and
+    pitch) of some view already taken ((m, 5)); False when nothing is planned or nothing was taken."""
+    if len(planned) == 0 or len(taken) == 0:
+        return False
+    near = np.linalg.norm(planned[:, None, :3] - taken[None, :, :3], axis=2) <= position_m
+    yaw = np.abs(np.angle(np.exp(1j * (planned[:, None, 3] - taken[None, :, 3]))))
+    pitch = np.abs(planned[:, None, 4] - taken[None, :, 4])
+    same = near & (yaw <= np.radians(angle_deg)) & (pitch <= np.radians(angle_deg))
+    return bool(same.any(axis=1).all())
+
+
 def budget_views(views: pa.Table, remaining: int) -> pa.Table:
     """The first `remaining` views, taken round-robin over robots in each robot's order."""
     if views.num_rows <= remaining:
