@@ -172,8 +172,8 @@ class _RunState:
     previous_gaussians: StageOutputs | None = None
     previous_update: StageOutputs | None = None
     frames_at_last_prune: int = 0
-    taken_views: list[np.ndarray] = field(default_factory=list)
-    """Each iteration's views as (n, 5) x, y, z, yaw, pitch: what the stall check compares the planned views with."""
+    taken_views: np.ndarray = field(default_factory=lambda: np.zeros((0, 5)))
+    """Every view taken so far, (n, 5) x, y, z, yaw, pitch: what the stall check compares the planned views with."""
     stalled_iterations: int = 0
     stop_reason: str = ""
     progress: RunProgress | None = None
@@ -301,8 +301,8 @@ class _Iteration:
         st.robots = planned.table("robots")
         remaining = config.capture.view_budget - st.frame_index
         next_views = budget_views(planned.table("next_views"), remaining)
-        st.taken_views.append(viewpoint_array(self.viewpoints))
-        repeats = repeats_taken_views(viewpoint_array(next_views), np.concatenate(st.taken_views))
+        st.taken_views = np.concatenate([st.taken_views, viewpoint_array(self.viewpoints)])
+        repeats = repeats_taken_views(viewpoint_array(next_views), st.taken_views)
         st.stalled_iterations = st.stalled_iterations + 1 if repeats else 0
         stall_limit = config.capture.stall_iterations
         if generated.table("tasks").num_rows == 0:

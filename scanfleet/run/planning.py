@@ -22,6 +22,7 @@ import numpy as np
 import pyarrow as pa
 
 from scanfleet.config import RunConfig
+from scanfleet.geometry import wrap_angle
 from scanfleet.run.context import MapState, RunContext, ensure_maps, run_cached, table_hash
 from scanfleet.schema import empty_table, make_table
 from scanfleet.errors import InputError
@@ -473,7 +474,7 @@ def repeats_taken_views(planned: np.ndarray, taken: np.ndarray, position_m: floa
     if len(planned) == 0 or len(taken) == 0:
         return False
     near = np.linalg.norm(planned[:, None, :3] - taken[None, :, :3], axis=2) <= position_m
-    yaw = np.abs(np.angle(np.exp(1j * (planned[:, None, 3] - taken[None, :, 3]))))
+    yaw = np.abs(wrap_angle(planned[:, None, 3] - taken[None, :, 3]))
     pitch = np.abs(planned[:, None, 4] - taken[None, :, 4])
     same = near & (yaw <= np.radians(angle_deg)) & (pitch <= np.radians(angle_deg))
     return bool(same.any(axis=1).all())
