@@ -990,6 +990,13 @@ class ReconTaskConfig:
     """'surface' source: the target points of a POI are the downsampled points within this distance (m) of it."""
     min_gain: float = 0.0
     """A POI whose best viewpoint's gain is not above this gets no task."""
+    max_poi_visits: int = 0
+    """A surface point within poi_visit_radius of this many POIs whose viewpoints robots reached no longer becomes a
+    POI (it still counts in the gains); 0: no limit (Algorithm 1 as in the paper). Without it a POI that a view does
+    not make less uncertain is picked again every iteration: on studio's V6 runs 15-53 % of the reconstruction tasks
+    reached lay within 0.5 m of two or more POIs reached before. Like frontiers.max_visits and ms3dsr.max_visits."""
+    poi_visit_radius: float = 0.5
+    """Distance (m) within which a reached POI counts as a visit of a surface point (max_poi_visits)."""
     ray_step_cells: float = 1.0
     """Step of the occlusion ray cast through occupied cells, in cells."""
     task_id_base: int = 1_000_000
@@ -1010,6 +1017,8 @@ class ReconTaskConfig:
         _require(self.max_gain_points >= 1, "recon_tasks.max_gain_points must be at least 1")
         _require(self.surface_radius > 0, "recon_tasks.surface_radius must be positive")
         _require(self.min_gain >= 0, "recon_tasks.min_gain must be non-negative")
+        _require(0 <= self.max_poi_visits <= 255, "recon_tasks.max_poi_visits must be in [0, 255] (0: no limit)")
+        _require(self.poi_visit_radius > 0, "recon_tasks.poi_visit_radius must be positive (metres)")
         _require(0.2 <= self.ray_step_cells <= 2.0, "recon_tasks.ray_step_cells must be in [0.2, 2]")
         _require(self.task_id_base >= 1, "recon_tasks.task_id_base must be positive")
 
@@ -1344,9 +1353,11 @@ class RunConfig:
 # default gets the run id it had before the field existed (`run_id_dict`), so a sweep continues from its kept cells.
 # capture.stall_iterations changes a run only once it stalls: of the 251 cells kept after the meshing fix one did
 # (111 iterations where the others take 1-12), and that cell was removed and made again with the stop.
+# recon_tasks.max_poi_visits at 0 is the planner the kept cells ran; poi_visit_radius acts only when it is on.
 DIGEST_NEUTRAL_DEFAULTS: dict[str, Any] = {"modes.share": "tasks", "capture.start_layout": "spread",
                                            "prune.cadence": "iteration", "metrics.oracle_station_spacing": 1.0,
-                                           "capture.stall_iterations": 3}
+                                           "capture.stall_iterations": 3, "recon_tasks.max_poi_visits": 0,
+                                           "recon_tasks.poi_visit_radius": 0.5}
 
 
 def run_id_dict(config: "RunConfig") -> dict[str, Any]:

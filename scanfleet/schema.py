@@ -469,6 +469,17 @@ SURFACE_ELEMENTS = _schema(
     "MS3DSR surface elements: occupied cells next to the frontier of the known space, grouped, with a normal",
 )
 
+POI_VISITS = _schema(
+    [
+        _f("x", pa.float64(), "m", "world", "position of a POI whose reconstruction task a robot reached"),
+        _f("y", pa.float64(), "m", "world"),
+        _f("z", pa.float64(), "m", "world"),
+        _f("uncertainty", pa.float64(), doc="the POI's surface uncertainty when its task was made"),
+        _f("iteration", pa.int32(), doc="iteration whose plan reached the task"),
+    ],
+    "reconstruction planner state (recon_tasks.max_poi_visits): one row per POI visit, in the order made",
+)
+
 SURFACE_ELEMENT_VISITS = _schema(
     [
         _f("element_id", pa.int64()),
@@ -537,6 +548,7 @@ ARTIFACTS: dict[str, pa.Schema] = {
     "modes": MODES,
     "surface_elements": SURFACE_ELEMENTS,
     "surface_element_visits": SURFACE_ELEMENT_VISITS,
+    "poi_visits": POI_VISITS,
     "robot_activity": ROBOT_ACTIVITY,
 }
 

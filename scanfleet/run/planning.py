@@ -127,8 +127,10 @@ def exploration_tasks(config: RunConfig, floor_z: float, grid: OccupancyGrid, fr
 
 
 def reconstruction_tasks(config: RunConfig, source: str | None, surface: SurfaceInputs | None, grid: OccupancyGrid,
-                         esdf: Esdf) -> tuple[pa.Table, pa.Table]:
-    """Reconstruction tasks and their POIs from the surface inputs for `source` (empty tables when None)."""
+                         esdf: Esdf, poi_visits: pa.Table | None = None) -> tuple[pa.Table, pa.Table]:
+    """Reconstruction tasks and their POIs from the surface inputs for `source` (empty tables when None).
+
+    `poi_visits` (schema `poi_visits`) are the POIs reached so far, read when recon_tasks.max_poi_visits is on."""
     if source is None or surface is None:
         return empty_table("tasks"), POIS.empty_table()
     if source == "incompleteness":  # ACAMS
@@ -137,9 +139,31 @@ def reconstruction_tasks(config: RunConfig, source: str | None, surface: Surface
         out = incompleteness_tasks(surface.S, surface.point_instance, surface.instances, grid, esdf, config.acams,
                                    config.recon_tasks, config.robot, config.sensor)
     else:
+        visited = poi_visit_positions(poi_visits) if config.recon_tasks.max_poi_visits else None
         out = generate_reconstruction_tasks(source, surface.S, surface.U, surface.instances, surface.point_instance, grid, esdf,
-                                            config.recon_tasks, config.robot, config.sensor)
+                                            config.recon_tasks, config.robot, config.sensor, visited)
     return out.tasks, out.pois
+
+
+def poi_visit_positions(poi_visits: pa.Table | None) -> np.ndarray:
+    """(K, 3) m positions of the POI visits of a `poi_visits` table (none: (0, 3))."""
+    if poi_visits is None or not poi_visits.num_rows:
+        return np.zeros((0, 3))
+    return np.stack([poi_visits[c].to_numpy() for c in ("x", "y", "z")], axis=1).astype(float)
+
+
+def record_poi_visits(poi_visits: pa.Table | None, pois: pa.Table | None, reached_task_ids, iteration: int) -> pa.Table:
+    """poi_visits plus one row for each POI of `pois` whose task is among reached_task_ids (that plan's iteration)."""
+    base = poi_visits if poi_visits is not None else empty_table("poi_visits")
+    reached = np.asarray(reached_task_ids, np.int64).reshape(-1)
+    if pois is None or not pois.num_rows or not len(reached):
+        return base
+    hit = pois.filter(pa.array(np.isin(pois["task_id"].to_numpy(), reached)))
+    if not hit.num_rows:
+        return base
+    new = make_table("poi_visits", {"x": hit["x"], "y": hit["y"], "z": hit["z"], "uncertainty": hit["uncertainty"],
+                                    "iteration": np.full(hit.num_rows, iteration, np.int32)})
+    return pa.concat_tables([base, new])
 
 
 def merge_tasks(exploration: pa.Table, reconstruction: pa.Table) -> pa.Table:
@@ -218,18 +242,21 @@ class IterationPlan(NamedTuple):
     assignment: pa.Table
     paths: PathPlan
     timings: dict
+    poi_visits: pa.Table | None = None  # the POI visits after this plan (recon_tasks.max_poi_visits on; else None)
 
 
 def plan_iteration(config: RunConfig, grid: OccupancyGrid, frontier_state, states: np.ndarray, floor_z: float | None = None,
                    surface: SurfaceInputs | None = None, start_time_s=0.0,
-                   tsdf_vertices: tuple[np.ndarray, np.ndarray] | None = None) -> IterationPlan:
+                   tsdf_vertices: tuple[np.ndarray, np.ndarray] | None = None,
+                   poi_visits: pa.Table | None = None) -> IterationPlan:
     """ESDF, frontiers, exploration and reconstruction tasks, modes, assignment and paths of robots (R, 5), as `config` says.
 
     `floor_z` defaults to esdf.floor_z; `surface` feeds the reconstruction tasks (None: exploration only);
     `tsdf_vertices` (see tsdf_surface) is MS3DSR's surface (None: it falls back to the occupancy cells). T_task covers
     the ESDF, frontiers, exploration viewpoints and reconstruction tasks; T_colla the reachability, modes and
     assignment; T_sr each robot's tour and trajectory (the shared grid graph is `paths_shared_s`). The visits of the
-    exploration tasks reached are recorded in the frontier state (so frontiers no view clears stop drawing robots).
+    exploration tasks reached are recorded in the frontier state (so frontiers no view clears stop drawing robots);
+    with recon_tasks.max_poi_visits on, pass the previous plan's `poi_visits` to carry the POI visits on.
     """
     floor_z = float(config.esdf.floor_z if floor_z is None else floor_z)
     states = np.asarray(states, float).reshape(-1, 5)
@@ -242,7 +269,7 @@ def plan_iteration(config: RunConfig, grid: OccupancyGrid, frontier_state, state
     t3 = time.perf_counter()
     has_instances = surface is not None and surface.point_instance is not None
     source = reconstruction_source(config, surface is not None and surface.U is not None, has_instances)
-    reconstruction, pois = reconstruction_tasks(config, source, surface, grid, esdf)
+    reconstruction, pois = reconstruction_tasks(config, source, surface, grid, esdf, poi_visits)
     tasks = merge_tasks(exploration, reconstruction)
     t4 = time.perf_counter()
     reachable = reachability(config, esdf, tasks, states)
@@ -253,13 +280,18 @@ def plan_iteration(config: RunConfig, grid: OccupancyGrid, frontier_state, state
     plan = robot_paths(config, esdf, states, tasks, assignment, start_time_s)
     base = config.recon_tasks.task_id_base
     record_visits(frontier_state, [t for t in plan.tasks_reached if t < base])  # exploration ids are cluster ids
+    visits_after = None
+    if config.recon_tasks.max_poi_visits and source in ("semantic", "surface"):
+        done = poi_visits["iteration"].to_numpy() if poi_visits is not None and poi_visits.num_rows else np.zeros(0)
+        visits_after = record_poi_visits(poi_visits, pois, plan.tasks_reached, int(done.max()) + 1 if len(done) else 0)
     timings = {"T_task": t4 - t0, "T_colla": t6 - t4, "T_sr": list(plan.timings["T_sr"]),
                "paths_shared_s": plan.timings["graph_s"], "esdf_s": t1 - t0, "frontiers_s": t2 - t1,
                "viewpoints_s": t3 - t2, "recon_tasks_s": t4 - t3, "modes_s": t5 - t4, "cluster_s": t6 - t5,
                "n_tasks": float(tasks.num_rows), "n_clusters": float(len(frontier_state.clusters)),
                "n_exploration_tasks": float(exploration.num_rows), "n_reconstruction_tasks": float(reconstruction.num_rows)}
     modes_out = baseline_modes if baseline_modes is not None else (modes if config.modes.enabled else None)
-    return IterationPlan(frontier_state, esdf, tasks, frontiers_table(frontier_state), pois, modes_out, assignment, plan, timings)
+    return IterationPlan(frontier_state, esdf, tasks, frontiers_table(frontier_state), pois, modes_out, assignment, plan, timings,
+                         visits_after)
 
 
 # -- the run's planner stages, cached by the store ------------------------------------------------
@@ -318,6 +350,18 @@ def _surface_inputs(source: str | None, gaussians: StageOutputs | None, segmente
     return SurfaceInputs(S, U, instances, point_instance)
 
 
+def _poi_visits(ctx: RunContext, iteration: int, previous_key: str, previous_tours: pa.Table | None) -> pa.Table:
+    """The POI visits carried on from the previous iteration's generate_tasks (its visits, its POIs) and tours."""
+    previous = ctx.store.outputs(iteration - 1, "generate_tasks") if iteration > 0 and previous_key else None
+    if previous is None:
+        return empty_table("poi_visits")
+    visits = previous.table("poi_visits") if "poi_visits" in previous.hashes else None
+    pois = previous.table("pois") if "pois" in previous.hashes else None
+    reached = (previous_tours.filter(previous_tours["reached"])["task_id"].to_numpy()
+               if previous_tours is not None and previous_tours.num_rows else [])
+    return record_poi_visits(visits, pois, reached, iteration - 1)
+
+
 def _element_visits(ctx: RunContext, iteration: int, previous_key: str, previous_tours: pa.Table | None) -> dict[int, int]:
     """MS3DSR's element visits carried on from the previous iteration's generate_tasks and tours."""
     previous = ctx.store.outputs(iteration - 1, "generate_tasks") if iteration > 0 and previous_key else None
@@ -362,9 +406,12 @@ def generate_tasks_stage(ctx: RunContext, iteration: int, fused: StageOutputs, m
                                                surface)
         # the frontier update is not part of MS3DSR (its artifacts are kept for the loop)
         not_method = t2 - t1 if cfg.tasks.source == "surface_elements" else 0.0
+        # POI visits are planner state like the frontier visits; kept only when the limit is on (old stores lack them)
+        poi_visits = (_poi_visits(ctx, iteration, previous_key, previous_tours)
+                      if cfg.recon_tasks.max_poi_visits and source in ("semantic", "surface") else None)
         t3 = time.perf_counter()
         reconstruction, pois = reconstruction_tasks(cfg, source, _surface_inputs(source, gaussians, segmented), maps.occupancy,
-                                                    planner.esdf)
+                                                    planner.esdf, poi_visits)
         tasks = merge_tasks(exploration, reconstruction)
         t4 = time.perf_counter()
         cells, clusters = frontier_state_tables(planner.frontiers)
@@ -374,6 +421,8 @@ def generate_tasks_stage(ctx: RunContext, iteration: int, fused: StageOutputs, m
                   "frontier_clusters": clusters, "planning_times": times}
         if source is not None:
             tables["pois"] = pois
+        if poi_visits is not None:
+            tables["poi_visits"] = poi_visits
         tables.update(extra)
         return tables, None
 

@@ -9,7 +9,9 @@ C_min <= objectness <= C_max. For each, in increasing instance id:
 3. POIs: the most uncertain point of S^d_i, then repeatedly the most uncertain remaining point at least
    d_POI (3D) from every POI picked so far, until none is left (ties: the earlier point); only points
    with uncertainty above `min_uncertainty` qualify, so an instance with no uncertain point has no POI;
-   over all instances at most `max_pois` POIs are kept per iteration, the most uncertain;
+   over all instances at most `max_pois` POIs are kept per iteration, the most uncertain; with
+   `max_poi_visits` > 0 (not in the paper) a point within `poi_visit_radius` of that many POIs whose viewpoints
+   robots reached in earlier iterations no longer qualifies (`poi_eligible`);
 4. candidate viewpoints per POI: rings of `radii` around it in the plane at camera height, every
    `angle_step_deg`, each looking at the POI (yaw) and pitched toward it (clipped to the camera's limits,
    plus `pitch_offsets_deg`); a candidate is kept when its cell is reachable on the ESDF (known free,
@@ -87,15 +89,19 @@ def downsample_indices(indices: np.ndarray, n_down: int) -> np.ndarray:
 
 
 def select_pois(points: np.ndarray, sigma: np.ndarray, d_poi: float, min_uncertainty: float = 0.0,
-                max_pois: int = 0) -> np.ndarray:
+                max_pois: int = 0, eligible: np.ndarray | None = None) -> np.ndarray:
     """Indices (k,) into points (P, 3) m of the POIs in the order picked: greedy by decreasing sigma (P,), >= d_poi apart.
 
-    Only points with sigma > min_uncertainty qualify; ties go to the earlier point; max_pois > 0 stops early.
+    Only points with sigma > min_uncertainty qualify, and only those `eligible` (P,) bool marks when given; ties go
+    to the earlier point; max_pois > 0 stops early.
     """
     points = np.asarray(points, float).reshape(-1, 3)
     sigma = np.asarray(sigma, float).reshape(-1)
     order = np.argsort(-sigma, kind="stable")
-    order = order[sigma[order] > min_uncertainty]
+    qualifies = sigma[order] > min_uncertainty
+    if eligible is not None:
+        qualifies &= np.asarray(eligible, bool).reshape(-1)[order]
+    order = order[qualifies]
     if not len(order):
         return np.zeros(0, np.int64)
     cand = points[order]
@@ -117,6 +123,19 @@ def select_pois(points: np.ndarray, sigma: np.ndarray, d_poi: float, min_uncerta
         if pos >= len(order):
             break
     return np.array(chosen, np.int64)
+
+
+def poi_eligible(points: np.ndarray, visited: np.ndarray | None, radius: float, max_visits: int) -> np.ndarray | None:
+    """(P,) bool: points (P, 3) m with fewer than max_visits visited POIs (K, 3) m within radius m; None when no limit.
+
+    A POI is visited when a robot reached its task's viewpoint. Points around POIs that max_visits views did not
+    make less uncertain stop drawing robots there, as frontiers do after frontiers.max_visits.
+    """
+    if not max_visits or visited is None or not len(visited) or not len(points):
+        return None
+    tree = cKDTree(np.asarray(visited, float).reshape(-1, 3))
+    counts = tree.query_ball_point(np.asarray(points, float).reshape(-1, 3), radius, return_length=True)
+    return np.asarray(counts) < max_visits
 
 
 def candidate_viewpoints(poi: np.ndarray, esdf: Esdf, grid: OccupancyGrid, cfg: ReconTaskConfig,
@@ -394,11 +413,13 @@ def _score_and_build(pois: list[dict], grid: OccupancyGrid, esdf: Esdf, cfg: Rec
 
 
 def reconstruction_tasks(S: np.ndarray, U: np.ndarray, instances: pa.Table, point_instance: np.ndarray, grid: OccupancyGrid,
-                         esdf: Esdf, cfg: ReconTaskConfig, robot_cfg: RobotConfig, sensor_cfg: SensorConfig) -> ReconTaskOutput:
+                         esdf: Esdf, cfg: ReconTaskConfig, robot_cfg: RobotConfig, sensor_cfg: SensorConfig,
+                         visited_pois: np.ndarray | None = None) -> ReconTaskOutput:
     """Semantic-guided reconstruction tasks (Algorithm 1) from surface points S (M, 3) m, uncertainty U (M,), instances and point_instance (M,).
 
     `instances` has instance_id, objectness (and label); `point_instance` holds the instance id of each
-    surface point (-1: none). Returns (tasks, pois, timings); empty tables when nothing qualifies.
+    surface point (-1: none); `visited_pois` (K, 3) m are the POIs reached so far (cfg.max_poi_visits). Returns
+    (tasks, pois, timings); empty tables when nothing qualifies.
     """
     t0 = time.perf_counter()
     S, U = _check_surface(S, U)
@@ -419,7 +440,8 @@ def reconstruction_tasks(S: np.ndarray, U: np.ndarray, instances: pa.Table, poin
         for g, iid in enumerate(groups):
             members = downsample_indices(idx[bounds[g]:bounds[g + 1]], cfg.n_down)
             pts, sig = S[members], U[members]
-            chosen = select_pois(pts, sig, cfg.d_poi, cfg.min_uncertainty, cfg.max_pois_per_instance)
+            eligible = poi_eligible(pts, visited_pois, cfg.poi_visit_radius, cfg.max_poi_visits)
+            chosen = select_pois(pts, sig, cfg.d_poi, cfg.min_uncertainty, cfg.max_pois_per_instance, eligible)
             if not len(chosen):
                 log.debug("instance %d: no point with uncertainty above %.3g, no reconstruction task", iid, cfg.min_uncertainty)
             for k, c in enumerate(chosen):
@@ -434,14 +456,17 @@ def reconstruction_tasks(S: np.ndarray, U: np.ndarray, instances: pa.Table, poin
 
 
 def surface_tasks(S: np.ndarray, U: np.ndarray, grid: OccupancyGrid, esdf: Esdf, cfg: ReconTaskConfig,
-                  robot_cfg: RobotConfig, sensor_cfg: SensorConfig) -> ReconTaskOutput:
-    """Surface-uncertainty reconstruction tasks (variant V3): POIs over all of S (M, 3) m and U_gs (M,), no instances."""
+                  robot_cfg: RobotConfig, sensor_cfg: SensorConfig, visited_pois: np.ndarray | None = None) -> ReconTaskOutput:
+    """Surface-uncertainty reconstruction tasks (variant V3): POIs over all of S (M, 3) m and U_gs (M,), no instances.
+
+    `visited_pois` (K, 3) m as for `reconstruction_tasks`."""
     t0 = time.perf_counter()
     S, U = _check_surface(S, U)
     members = downsample_indices(np.arange(len(S)), cfg.n_down)
     pts, sig = S[members], U[members]
     limit = cfg.max_pois  # the global cap already applies while picking: the most uncertain POIs come first
-    chosen = select_pois(pts, sig, cfg.d_poi, cfg.min_uncertainty, limit)
+    eligible = poi_eligible(pts, visited_pois, cfg.poi_visit_radius, cfg.max_poi_visits)
+    chosen = select_pois(pts, sig, cfg.d_poi, cfg.min_uncertainty, limit, eligible)
     pois: list[dict] = []
     if len(chosen):
         tree = cKDTree(pts)
@@ -460,14 +485,15 @@ def surface_tasks(S: np.ndarray, U: np.ndarray, grid: OccupancyGrid, esdf: Esdf,
 
 def generate_reconstruction_tasks(source: str | None, S: np.ndarray, U: np.ndarray, instances: pa.Table | None,
                                   point_instance: np.ndarray | None, grid: OccupancyGrid, esdf: Esdf, cfg: ReconTaskConfig,
-                                  robot_cfg: RobotConfig, sensor_cfg: SensorConfig) -> ReconTaskOutput:
+                                  robot_cfg: RobotConfig, sensor_cfg: SensorConfig,
+                                  visited_pois: np.ndarray | None = None) -> ReconTaskOutput:
     """Dispatch on the variant's task source: None (no reconstruction tasks), 'surface' or 'semantic'."""
     if source is None:
         return ReconTaskOutput(empty_table("tasks"), POIS.empty_table(), {"recon_tasks_s": 0.0, "n_tasks": 0.0})
     if source == "surface":
-        return surface_tasks(S, U, grid, esdf, cfg, robot_cfg, sensor_cfg)
+        return surface_tasks(S, U, grid, esdf, cfg, robot_cfg, sensor_cfg, visited_pois)
     if source == "semantic":
         if instances is None or point_instance is None:
             raise InputError("semantic reconstruction tasks need the instances table and point_instance")
-        return reconstruction_tasks(S, U, instances, point_instance, grid, esdf, cfg, robot_cfg, sensor_cfg)
+        return reconstruction_tasks(S, U, instances, point_instance, grid, esdf, cfg, robot_cfg, sensor_cfg, visited_pois)
     raise InputError(f"unknown reconstruction task source {source!r}; use None, 'surface' or 'semantic'")

@@ -11,7 +11,7 @@ from scanfleet.stages.esdf import compute_esdf
 from scanfleet.config import ReconTaskConfig
 from scanfleet.stages.occupancy import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 from scanfleet.stages.recon_tasks import (
-    POIS, best_viewpoints, candidate_viewpoints, downsample_indices, generate_reconstruction_tasks,
+    POIS, best_viewpoints, candidate_viewpoints, downsample_indices, generate_reconstruction_tasks, poi_eligible,
     reconstruction_instance_ids, reconstruction_tasks, select_pois, surface_tasks, viewpoint_gains,
 )
 
@@ -259,6 +259,51 @@ def test_no_task_without_uncertainty_or_inputs():
     assert surface_tasks(np.zeros((0, 3)), np.zeros(0), grid, esdf, cfg, ROBOT, SENSOR).tasks.num_rows == 0
 
 
+# -- POI visits (recon_tasks.max_poi_visits) ------------------------------------------------------
+
+def test_a_point_near_max_visits_visited_pois_is_not_eligible():
+    points = np.array([[0.0, 0, 0], [0.55, 0, 0], [2.0, 0, 0]])
+    visited = np.array([[0.0, 0, 0.1], [0.1, 0, 0]])  # two visits near the first point, one near the second
+    assert poi_eligible(points, visited, 0.5, 0) is None  # no limit
+    assert poi_eligible(points, np.zeros((0, 3)), 0.5, 2) is None  # nothing visited yet
+    assert poi_eligible(points, visited, 0.5, 2).tolist() == [False, True, True]
+    assert poi_eligible(points, visited, 0.5, 1).tolist() == [False, False, True]
+    assert poi_eligible(points, visited, 0.05, 1).tolist() == [True, True, True]
+
+
+def test_select_pois_skips_points_not_eligible_without_them_blocking_others():
+    points = np.array([[0.0, 0, 0], [0.5, 0, 0], [3.0, 0, 0]])
+    sigma = np.array([0.9, 0.8, 0.1])
+    assert select_pois(points, sigma, 1.2).tolist() == [0, 2]  # the second lies within d_POI of the first
+    # the first is left out: it no longer suppresses its neighbour, which becomes a POI
+    assert select_pois(points, sigma, 1.2, eligible=np.array([False, True, True])).tolist() == [1, 2]
+    assert select_pois(points, sigma, 1.2, eligible=np.zeros(3, bool)).size == 0
+
+
+def test_a_poi_visited_max_poi_visits_times_gives_way_to_the_next_uncertain_point():
+    S, U, instances, point_instance, grid, esdf = scene_inputs()
+    cfg = ReconTaskConfig(max_poi_visits=2)
+    first = reconstruction_tasks(S, U, instances, point_instance, grid, esdf, cfg, ROBOT, SENSOR).pois
+    xyz = np.array([[first[c][0].as_py() for c in "xyz"]])
+    once = reconstruction_tasks(S, U, instances, point_instance, grid, esdf, cfg, ROBOT, SENSOR, visited_pois=xyz).pois
+    assert once.equals(first)  # one visit of two: Algorithm 1 unchanged
+    twice = reconstruction_tasks(S, U, instances, point_instance, grid, esdf, cfg, ROBOT, SENSOR,
+                                 visited_pois=np.repeat(xyz, 2, axis=0)).pois
+    p = np.stack([twice[c].to_numpy() for c in "xyz"], axis=1)
+    assert len(p) and np.linalg.norm(p - xyz, axis=1).min() >= cfg.poi_visit_radius
+    # with the limit off the visits are ignored
+    off = reconstruction_tasks(S, U, instances, point_instance, grid, esdf, ReconTaskConfig(), ROBOT, SENSOR,
+                               visited_pois=np.repeat(xyz, 5, axis=0)).pois
+    assert off.equals(first)
+    # the surface source reads them alike
+    surface_cfg = ReconTaskConfig(source="surface", max_poi_visits=1)
+    base = surface_tasks(S, U, grid, esdf, surface_cfg, ROBOT, SENSOR).pois
+    top = np.array([[base[c][0].as_py() for c in "xyz"]])
+    moved = surface_tasks(S, U, grid, esdf, surface_cfg, ROBOT, SENSOR, visited_pois=top).pois
+    q = np.stack([moved[c].to_numpy() for c in "xyz"], axis=1)
+    assert len(q) == 0 or np.linalg.norm(q - top, axis=1).min() >= surface_cfg.poi_visit_radius
+
+
 def test_bad_inputs_raise_input_errors():
     S, U, instances, point_instance, grid, esdf = scene_inputs()
     cfg = ReconTaskConfig()
@@ -276,6 +321,7 @@ def test_bad_inputs_raise_input_errors():
 
 def test_config_validation():
     ReconTaskConfig().validate()
-    for bad in ({"n_down": 0}, {"d_poi": 0.0}, {"c_min": 0.7}, {"source": "lidar"}, {"radii": ()}):
+    for bad in ({"n_down": 0}, {"d_poi": 0.0}, {"c_min": 0.7}, {"source": "lidar"}, {"radii": ()},
+                {"max_poi_visits": -1}, {"max_poi_visits": 256}, {"poi_visit_radius": 0.0}):
         with pytest.raises(ConfigError):
             ReconTaskConfig(**bad).validate()
