@@ -993,7 +993,7 @@ class ReconTaskConfig:
     max_poi_visits: int = 0
     """A surface point within poi_visit_radius of this many POIs whose viewpoints robots reached no longer becomes a
     POI (it still counts in the gains); 0: no limit (Algorithm 1 as in the paper). Without it a POI that a view does
-    not make less uncertain is picked again every iteration: on studio's V6 runs 15-53 % of the reconstruction tasks
+    not make less uncertain is picked again every iteration: on studio's V6 runs 15-42 % of the reconstruction tasks
     reached lay within 0.5 m of two or more POIs reached before. Like frontiers.max_visits and ms3dsr.max_visits."""
     poi_visit_radius: float = 0.5
     """Distance (m) within which a reached POI counts as a visit of a surface point (max_poi_visits)."""

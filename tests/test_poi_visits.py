@@ -1,5 +1,9 @@
 """POI visits (recon_tasks.max_poi_visits): recorded from the tours that reached POIs, carried on, read by Algorithm 1."""
 
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pyarrow as pa
 
@@ -61,3 +65,7 @@ def test_a_run_with_the_limit_keeps_robots_away_from_pois_it_reached(tmp_path):
         tours = run.table("tours", it)
         expected = record_poi_visits(visits, pois, tours.filter(tours["reached"])["task_id"].to_numpy(), it)
     assert expected.num_rows >= 1, "the smoke run reached no POI: the test checks nothing"
+    # bench/poi_revisits.py counts the same visits, and finds no POI reached near one reached before
+    script = Path(__file__).resolve().parents[1] / "bench" / "poi_revisits.py"
+    done = subprocess.run([sys.executable, str(script), str(run.run_dir)], capture_output=True, text=True, check=True)
+    assert f"| {run.run_id} | V3 | {expected.num_rows} | 0 | 0 | 0% |" in done.stdout
