@@ -48,8 +48,9 @@ VARIANT ?= V6-EXPLORE-FIRST
 run: $(STAMP) $(NATIVE_STAMP)
 	$(VENV)/bin/scanfleet run --scene apartment --robots 4 --variant $(VARIANT)
 
+# the 15 slowest tests are listed at the end, so a log shows where the suite's time goes (it should stay under 15 min)
 test: $(STAMP) $(NATIVE_STAMP)
-	$(PY) -m pytest -q -m "not slow"
+	$(PY) -m pytest -q -m "not slow" --durations=15
 
 test-all: $(STAMP) $(NATIVE_STAMP)
 	$(PY) -m pytest -q
