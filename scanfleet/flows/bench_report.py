@@ -646,8 +646,9 @@ def write_bench_report(out_dir: str | Path, name: str, runs: list, outcomes: dic
 def _method_colours(methods: list[str]) -> dict[str, Any]:
     import matplotlib
 
-    cmap = matplotlib.colormaps["tab10"]
-    return {m: cmap(i % 10) for i, m in enumerate(methods)}
+    # tab10 repeats after ten methods (the default sweep has twelve: V1 and ACAMS were both blue); tab20 does not
+    cmap = matplotlib.colormaps["tab10" if len(methods) <= 10 else "tab20"]
+    return {m: cmap(i % cmap.N) for i, m in enumerate(methods)}
 
 
 LINE_STYLES = ("-", "--", "-.", ":")
