@@ -199,3 +199,22 @@ def test_a_field_added_after_cells_were_kept_leaves_the_run_ids_as_they_were():
     assert run_id_dict(first)["modes"]["share"] == "exploration_first" and default_run_id(first) != default_run_id(v6)
     together = build_config("default", overrides={**variant_overrides("V6"), "scene": "house", "capture.start_layout": "together"})
     assert default_run_id(together) != default_run_id(v6)
+
+
+def test_plan_iteration_carries_the_poi_visits_when_the_limit_is_on():
+    from scanfleet.run.planning import poi_visit_positions
+
+    grid, surface, robots = small_world()
+    off = plan_iteration(variant_config("V3"), grid, None, robots, surface=surface)
+    assert off.poi_visits is None  # the paper's Algorithm 1 keeps no visits
+    config = apply_overrides(variant_config("V3"), {"recon_tasks.max_poi_visits": 1})
+    first = plan_iteration(config, grid, None, robots, surface=surface, iteration=0)
+    reached = set(first.paths.tasks_reached) & set(first.pois["task_id"].to_pylist())
+    assert first.poi_visits.num_rows == len(reached) >= 1
+    assert set(first.poi_visits["iteration"].to_pylist()) == {0}
+    second = plan_iteration(config, grid, None, robots, surface=surface, poi_visits=first.poi_visits, iteration=1)
+    p = np.stack([second.pois[c].to_numpy() for c in "xyz"], axis=1)
+    if len(p):  # the POIs reached before are no POIs any more, nor is anything within the radius of them
+        d = np.linalg.norm(p[:, None] - poi_visit_positions(first.poi_visits)[None], axis=2)
+        assert d.min() >= config.recon_tasks.poi_visit_radius
+    assert second.poi_visits.num_rows >= first.poi_visits.num_rows

@@ -248,7 +248,7 @@ class IterationPlan(NamedTuple):
 def plan_iteration(config: RunConfig, grid: OccupancyGrid, frontier_state, states: np.ndarray, floor_z: float | None = None,
                    surface: SurfaceInputs | None = None, start_time_s=0.0,
                    tsdf_vertices: tuple[np.ndarray, np.ndarray] | None = None,
-                   poi_visits: pa.Table | None = None) -> IterationPlan:
+                   poi_visits: pa.Table | None = None, iteration: int = 0) -> IterationPlan:
     """ESDF, frontiers, exploration and reconstruction tasks, modes, assignment and paths of robots (R, 5), as `config` says.
 
     `floor_z` defaults to esdf.floor_z; `surface` feeds the reconstruction tasks (None: exploration only);
@@ -256,7 +256,8 @@ def plan_iteration(config: RunConfig, grid: OccupancyGrid, frontier_state, state
     the ESDF, frontiers, exploration viewpoints and reconstruction tasks; T_colla the reachability, modes and
     assignment; T_sr each robot's tour and trajectory (the shared grid graph is `paths_shared_s`). The visits of the
     exploration tasks reached are recorded in the frontier state (so frontiers no view clears stop drawing robots);
-    with recon_tasks.max_poi_visits on, pass the previous plan's `poi_visits` to carry the POI visits on.
+    with recon_tasks.max_poi_visits on, pass the previous plan's `poi_visits` to carry the POI visits on (the visits
+    of this plan are recorded with `iteration`).
     """
     floor_z = float(config.esdf.floor_z if floor_z is None else floor_z)
     states = np.asarray(states, float).reshape(-1, 5)
@@ -282,8 +283,7 @@ def plan_iteration(config: RunConfig, grid: OccupancyGrid, frontier_state, state
     record_visits(frontier_state, [t for t in plan.tasks_reached if t < base])  # exploration ids are cluster ids
     visits_after = None
     if config.recon_tasks.max_poi_visits and source in ("semantic", "surface"):
-        done = poi_visits["iteration"].to_numpy() if poi_visits is not None and poi_visits.num_rows else np.zeros(0)
-        visits_after = record_poi_visits(poi_visits, pois, plan.tasks_reached, int(done.max()) + 1 if len(done) else 0)
+        visits_after = record_poi_visits(poi_visits, pois, plan.tasks_reached, iteration)
     timings = {"T_task": t4 - t0, "T_colla": t6 - t4, "T_sr": list(plan.timings["T_sr"]),
                "paths_shared_s": plan.timings["graph_s"], "esdf_s": t1 - t0, "frontiers_s": t2 - t1,
                "viewpoints_s": t3 - t2, "recon_tasks_s": t4 - t3, "modes_s": t5 - t4, "cluster_s": t6 - t5,
