@@ -16,23 +16,31 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from scipy.spatial import cKDTree
+
 from scanfleet.inspect import load_run
+from scanfleet.run.planning import poi_visit_positions, record_poi_visits
 
 
 def revisit_counts(run, radius: float) -> list[int]:
-    """Per reached POI of the run, in order: the POIs reached in earlier iterations within radius m."""
-    visited = np.zeros((0, 3))
+    """Per reached POI of the run, in order: the POIs reached in earlier iterations within radius m.
+
+    The visits are rebuilt with the planner's own `record_poi_visits`, so runs made without the limit (which store
+    no `poi_visits`) are counted alike."""
+    visits = None
     counts: list[int] = []
     for it in run.iterations():
         artifacts = run.artifacts(it)
         if "pois" not in artifacts or "tours" not in artifacts:
             continue
-        pois, tours = run.frame("pois", it), run.frame("tours", it)
-        reached = pois[pois["task_id"].isin(tours.loc[tours["reached"], "task_id"])]
-        xyz = reached[["x", "y", "z"]].to_numpy(float)
-        for p in xyz:
-            counts.append(int((np.linalg.norm(visited - p, axis=1) < radius).sum()))
-        visited = np.vstack([visited, xyz])
+        tours = run.table("tours", it)
+        before = poi_visit_positions(visits)
+        visits = record_poi_visits(visits, run.table("pois", it), tours.filter(tours["reached"])["task_id"].to_numpy(), it)
+        new = poi_visit_positions(visits)[len(before):]
+        if len(before) and len(new):
+            counts += cKDTree(before).query_ball_point(new, radius, return_length=True).tolist()
+        else:
+            counts += [0] * len(new)
     return counts
 
 
