@@ -921,12 +921,12 @@ class PruneConfig:
     """A Gaussian whose mean is farther than this (metres) from the nearest surface point is pruned."""
     every_frames: int = 30
     """Prune once at least this many frames arrived since the last pass (the paper: every 30 frames)."""
-    cadence: str = "iteration"
-    """Where the pass runs: 'iteration' (the `prune` stage after each iteration's 3DGS update, once every_frames
-    frames arrived since the last pass: about one pass per iteration) or 'frames' (inside update_gaussians, which
-    then trains the new frames in chunks that end at every multiple of every_frames frames of the run, and prunes
-    after each such chunk against this iteration's TSDF surface, as the paper's every 30 frames; the prune stage is
-    then absent from the DAG)."""
+    cadence: str = "frames"
+    """Where the pass runs: 'frames' (the default and the paper's every 30 frames: inside update_gaussians, which
+    trains the new frames in chunks that end at every multiple of every_frames frames of the run and prunes after
+    each such chunk against this iteration's TSDF surface; the prune stage is then absent from the DAG) or
+    'iteration' (the `prune` stage after each iteration's 3DGS update, once every_frames frames arrived since the
+    last pass: about one pass per iteration; the default of every cell kept before 2026-12-24)."""
 
     def validate(self) -> None:
         _require(self.max_distance > 0, "prune.max_distance must be positive")
@@ -1354,6 +1354,9 @@ class RunConfig:
 # capture.stall_iterations changes a run only once it stalls: of the 251 cells kept after the meshing fix one did
 # (111 iterations where the others take 1-12), and that cell was removed and made again with the stop.
 # recon_tasks.max_poi_visits at 0 is the planner the kept cells ran; poi_visit_radius acts only when it is on.
+# prune.cadence is listed with 'iteration', the value the cells kept before it existed ran, though its default is now
+# 'frames': those cells keep their ids under `--set prune.cadence=iteration`, and a run at the default 'frames' keeps
+# the id it had as `--set prune.cadence=frames` when that was a departure measured (bench/results_tuning/).
 DIGEST_NEUTRAL_DEFAULTS: dict[str, Any] = {"modes.share": "tasks", "capture.start_layout": "spread",
                                            "prune.cadence": "iteration", "metrics.oracle_station_spacing": 1.0,
                                            "capture.stall_iterations": 3, "recon_tasks.max_poi_visits": 0,
@@ -1361,7 +1364,7 @@ DIGEST_NEUTRAL_DEFAULTS: dict[str, Any] = {"modes.share": "tasks", "capture.star
 
 
 def run_id_dict(config: "RunConfig") -> dict[str, Any]:
-    """The config dict a run id hashes: to_dict() without the DIGEST_NEUTRAL_DEFAULTS fields that hold their default."""
+    """The config dict a run id hashes: to_dict() without the DIGEST_NEUTRAL_DEFAULTS fields that hold their listed value."""
     data = config.to_dict()
     for dotted, default in DIGEST_NEUTRAL_DEFAULTS.items():
         section, field_name = dotted.split(".")

@@ -54,12 +54,16 @@ def stored_config(data: dict[str, Any]) -> RunConfig:
     A run stored before the variants became config fields lacks NEW_VARIANT_FIELDS, and its recon_tasks.source was
     read by nothing (the variant's name chose the reconstruction tasks): those are taken from the variant the run
     names, so that resuming or re-running it plans as it did. A run stored with tsdf.weight_threshold t (meshed where
-    weight > t) reads back as tsdf.min_weight floor(t) + 1, the same voxels.
+    weight > t) reads back as tsdf.min_weight floor(t) + 1, the same voxels. A run stored before prune.cadence existed
+    pruned once per iteration, and reads back with 'iteration' (the default is now the paper's 'frames').
     """
     data = {section: dict(value) if isinstance(value, dict) else value for section, value in data.items()}
     tsdf = data.get("tsdf")
     if isinstance(tsdf, dict) and "weight_threshold" in tsdf:  # Open3D's strict weight > t, in whole frames
         tsdf["min_weight"] = int(math.floor(float(tsdf.pop("weight_threshold")))) + 1
+    prune = data.get("prune")
+    if isinstance(prune, dict) and "cadence" not in prune:
+        prune["cadence"] = "iteration"
     name = str(data.get("variant", "V6"))
     old = any(isinstance(data.get(key.split(".")[0]), dict) and key.split(".")[1] not in data[key.split(".")[0]]
               for key in NEW_VARIANT_FIELDS)

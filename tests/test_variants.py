@@ -163,6 +163,16 @@ def test_a_run_stored_before_variants_were_fields_resumes_as_its_variant():
     assert stored_config(current.to_dict()) == current  # a run stored now reads back as it is
 
 
+def test_a_run_stored_before_the_pruning_cadence_existed_reads_back_pruning_once_per_iteration():
+    from scanfleet.configure import stored_config
+
+    current = build_config("smoke", overrides={"variant": "V6"})
+    assert current.prune.cadence == "frames"  # the paper's every 30 frames
+    old = current.to_dict()
+    del old["prune"]["cadence"]
+    assert stored_config(old).prune.cadence == "iteration"  # what every run made before the field did
+
+
 def test_the_control_is_v6_with_objectness_cut_from_the_observations():
     assert list(VARIANTS)[8:] == list(CONTROLS) == ["V6-CONTROL", "V6-GLOBAL", "V6-PACKAGED",
                                                       "V6-EXPLORE-FIRST"]
@@ -185,14 +195,21 @@ def test_a_field_added_after_cells_were_kept_leaves_the_run_ids_as_they_were():
     from scanfleet.config import DIGEST_NEUTRAL_DEFAULTS, run_id_dict
     from scanfleet.run.pipeline import default_run_id
 
-    v6 = build_config("default", overrides={**variant_overrides("V6"), "scene": "house"})
+    # the kept cells of before 2026-12-24 pruned once per iteration; the paper's cadence is the default since
+    v6 = build_config("default", overrides={**variant_overrides("V6"), "scene": "house", "prune.cadence": "iteration"})
     before = v6.to_dict()
     for dotted, default in DIGEST_NEUTRAL_DEFAULTS.items():
         section, field_name = dotted.split(".")
         assert before[section].pop(field_name) == default
     assert run_id_dict(v6) == before  # the dict a config had before the fields existed
-    seed_1 = build_config("default", overrides={**variant_overrides("V6"), "scene": "house", "seed": 1})
-    assert (Path(__file__).resolve().parents[1] / "bench" / "results" / "house" / "V6" / f"{default_run_id(seed_1)}.csv").is_file()
+    kept = Path(__file__).resolve().parents[1] / "bench" / "results" / "house" / "V6"
+    seed_1 = build_config("default", overrides={**variant_overrides("V6"), "scene": "house", "seed": 1,
+                                                "prune.cadence": "iteration"})
+    assert (kept / f"{default_run_id(seed_1)}.csv").is_file()
+    # the default cadence keeps the id its cells had when it was a departure measured with --set prune.cadence=frames
+    paper = build_config("default", overrides={**variant_overrides("V6"), "scene": "house", "seed": 1})
+    assert paper.prune.cadence == "frames" and run_id_dict(paper)["prune"]["cadence"] == "frames"
+    assert (kept / f"{default_run_id(paper)}.csv").is_file() and default_run_id(paper) != default_run_id(seed_1)
     digest = hashlib.sha256(json.dumps(before, sort_keys=True).encode()).hexdigest()[:8]
     assert default_run_id(v6) == f"house-default-r4-s0-{digest}"
     first = build_config("default", overrides={**variant_overrides("V6-EXPLORE-FIRST"), "scene": "house"})

@@ -51,6 +51,12 @@ SECTIONS = ("sensor", "robot", "tsdf", "occupancy", "gaussians", "refine", "prun
 view budget (`oracle_refine_steps`) and, for the image capture, the runs' update size (`run_training_steps`)."""
 
 
+ORACLE_PRUNE_CADENCE = "iteration"
+"""The ceilings' pruning cadence, whatever the runs': one pass per 50-view update. The fifteen layouts' ceilings were
+captured with it before the runs' default became the paper's every 30 frames, and the cadence was level on the final
+metrics of studio and house (bench/RESULTS.md, "Departures measured on apartment"), so they are not captured again."""
+
+
 def oracle_cadence(views_per_iteration: int) -> int:
     """Views per update of the exhaustive capture for runs of this `capture.views_per_iteration`."""
     return max(int(views_per_iteration), ORACLE_VIEWS_PER_ITERATION)
@@ -91,7 +97,9 @@ def image_refine_steps(config, views: int) -> int:
 
 def ceiling_settings(config) -> dict:
     """The settings a layout's ceiling depends on: the SECTIONS, the capture's update size and the runs' view budget."""
-    return {"settings": {name: json.loads(config.section_json(name)) for name in SECTIONS if hasattr(config, name)},
+    settings = {name: json.loads(config.section_json(name)) for name in SECTIONS if hasattr(config, name)}
+    settings["prune"]["cadence"] = ORACLE_PRUNE_CADENCE
+    return {"settings": settings,
             "views_per_iteration": oracle_cadence(config.capture.views_per_iteration),
             "view_budget": int(config.capture.view_budget)}
 
@@ -239,7 +247,8 @@ def _run_capture(scene_name: str, scene, config, capture: str, out_dir: Path, pr
     write_trajectory(path, Trajectory(np.zeros(len(views), int), poses, np.arange(len(views), dtype=np.int64) * 10**8))
     overrides = {"scene": scene_name, "robots": 1, "capture.source": "trajectory",
                  "capture.trajectory": str(path.resolve()), "capture.view_budget": len(views),
-                 "capture.views_per_iteration": oracle_cadence(config.capture.views_per_iteration)}
+                 "capture.views_per_iteration": oracle_cadence(config.capture.views_per_iteration),
+                 "prune.cadence": ORACLE_PRUNE_CADENCE}
     if capture == "geometry":
         overrides["gaussians.enabled"] = False  # the TSDF and its mesh's metrics do not depend on the 3DGS map
     else:

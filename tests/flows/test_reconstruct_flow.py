@@ -87,9 +87,10 @@ def test_missing_trajectory_option_is_a_config_error():
 
 def test_changing_the_gaussian_training_recomputes_only_the_gaussian_branch(tmp_path):
     # V1's planner reads only the occupancy grid; past 30 frames, so a pruning pass runs
-    base = build_config("smoke", overrides={"capture.view_budget": 40, "variant": "V1"})
+    once = {"capture.view_budget": 40, "variant": "V1", "prune.cadence": "iteration"}  # the prune stage in the DAG
+    base = build_config("smoke", overrides=once)
     run_reconstruction(base, tmp_path, progress=False)
-    changed = build_config("smoke", overrides={"capture.view_budget": 40, "variant": "V1", "gaussians.steps": 10})
+    changed = build_config("smoke", overrides={**once, "gaussians.steps": 10})
     second = run_reconstruction(changed, tmp_path, progress=False)
     rows = [r for r in _timings(second.run_dir) if not r["stage"].startswith("T_")]
     # S for the segmentation is H_occ, which the 3DGS map's losses fill
@@ -170,9 +171,10 @@ def test_pruning_every_30_frames_inside_the_update_replaces_the_prune_stage(tmp_
     iteration's TSDF surface (its training log says how many it removed); the run id changes only with the setting."""
     from scanfleet.config import run_id_dict
 
-    base = build_config("smoke", overrides={"capture.view_budget": 64, "variant": "V1", "refine.steps": 0})
-    cfg = build_config("smoke", overrides={"capture.view_budget": 64, "variant": "V1", "refine.steps": 0,
-                                           "prune.cadence": "frames"})
+    base = build_config("smoke", overrides={"capture.view_budget": 64, "variant": "V1", "refine.steps": 0,
+                                            "prune.cadence": "iteration"})
+    cfg = build_config("smoke", overrides={"capture.view_budget": 64, "variant": "V1", "refine.steps": 0})
+    assert cfg.prune.cadence == "frames"  # the default, the paper's
     assert "cadence" not in run_id_dict(base)["prune"] and run_id_dict(cfg)["prune"]["cadence"] == "frames"
     result = run_reconstruction(cfg, tmp_path, progress=False)
     stages = {r["stage"] for r in _timings(result.run_dir)}
