@@ -191,7 +191,7 @@ def test_the_control_is_v6_with_objectness_cut_from_the_observations():
 
 
 def test_a_field_added_after_cells_were_kept_leaves_the_run_ids_as_they_were():
-    """bench/results/ holds cells by run id: modes.share at its default must not change V6's (kept) id."""
+    """bench/results*/ hold cells by run id: modes.share at its default must not change V6's (kept) id."""
     from scanfleet.config import DIGEST_NEUTRAL_DEFAULTS, run_id_dict
     from scanfleet.run.pipeline import default_run_id
 
@@ -202,14 +202,15 @@ def test_a_field_added_after_cells_were_kept_leaves_the_run_ids_as_they_were():
         section, field_name = dotted.split(".")
         assert before[section].pop(field_name) == default
     assert run_id_dict(v6) == before  # the dict a config had before the fields existed
-    kept = Path(__file__).resolve().parents[1] / "bench" / "results" / "house" / "V6"
+    bench = Path(__file__).resolve().parents[1] / "bench"
     seed_1 = build_config("default", overrides={**variant_overrides("V6"), "scene": "house", "seed": 1,
                                                 "prune.cadence": "iteration"})
-    assert (kept / f"{default_run_id(seed_1)}.csv").is_file()
+    assert (bench / "results_before_paper_cadence" / "house" / "V6" / f"{default_run_id(seed_1)}.csv").is_file()
     # the default cadence keeps the id its cells had when it was a departure measured with --set prune.cadence=frames
     paper = build_config("default", overrides={**variant_overrides("V6"), "scene": "house", "seed": 1})
     assert paper.prune.cadence == "frames" and run_id_dict(paper)["prune"]["cadence"] == "frames"
-    assert (kept / f"{default_run_id(paper)}.csv").is_file() and default_run_id(paper) != default_run_id(seed_1)
+    assert (bench / "results" / "house" / "V6" / f"{default_run_id(paper)}.csv").is_file()
+    assert default_run_id(paper) != default_run_id(seed_1)
     digest = hashlib.sha256(json.dumps(before, sort_keys=True).encode()).hexdigest()[:8]
     assert default_run_id(v6) == f"house-default-r4-s0-{digest}"
     first = build_config("default", overrides={**variant_overrides("V6-EXPLORE-FIRST"), "scene": "house"})

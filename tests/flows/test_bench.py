@@ -408,14 +408,14 @@ def test_sweep_killed_with_sigkill_halfway_and_started_again_reruns_only_the_unf
 
 
 def test_a_report_from_the_kept_cells_alone_takes_the_newest_cell_of_each_seed(tmp_path):
-    """`scanfleet bench --from-results`: the smoke sweep's ten kept cells (committed under bench/results/studio) make
+    """`scanfleet bench --from-results`: the smoke sweep's ten kept cells (committed under bench/results_before_paper_cadence/studio) make
     the same paired table without running anything; an older cell of the same seed (another commit's config) is
     left out and named."""
     import shutil
 
     from scanfleet.flows.bench import report_from_results
 
-    kept = Path(__file__).resolve().parents[2] / "bench" / "results" / "studio"
+    kept = Path(__file__).resolve().parents[2] / "bench" / "results_before_paper_cadence" / "studio"
     results = tmp_path / "results"
     shutil.copytree(kept, results / "studio")
     v1 = sorted(p for p in (results / "studio" / "V1").glob("*.csv") if not p.name.endswith(".curve.csv"))
@@ -463,7 +463,7 @@ def test_the_bench_command_takes_a_seed_range(tmp_path):
 
     from scanfleet.cli import app
 
-    kept = Path(__file__).resolve().parents[2] / "bench" / "results" / "studio"
+    kept = Path(__file__).resolve().parents[2] / "bench" / "results_before_paper_cadence" / "studio"
     results = tmp_path / "results"
     shutil.copytree(kept, results / "studio")
     common = ["bench", "--preset", "smoke", "--scene", "studio", "--variant", "V1", "--variant", "V6", "--from-results",
@@ -484,7 +484,7 @@ def test_compare_cells_pairs_a_tuning_sweeps_cells_with_the_default_ones(tmp_pat
     repo = Path(__file__).resolve().parents[2]
     script = repo / "bench" / "compare_cells.py"
     tuned = repo / "bench" / "results_tuning" / "acams_min_incompleteness_0.3" / "studio" / "ACAMS"
-    done = subprocess.run([sys.executable, str(script), str(repo / "bench" / "results" / "studio" / "ACAMS"), str(tuned),
+    done = subprocess.run([sys.executable, str(script), str(repo / "bench" / "results_before_paper_cadence" / "studio" / "ACAMS"), str(tuned),
                            "--since", "2026-12-18T13:00"], capture_output=True, text=True, cwd=repo, check=True)
     assert "seeds [0, 1, 2, 3, 4]" in done.stdout
     assert "| refined PSNR (dB) | 28.35 ± 0.84 | +0.27 ± 0.81 |" in done.stdout
@@ -523,7 +523,7 @@ def test_ablation_steps_prints_table_one_and_pairs_each_step_on_shared_seeds(tmp
     on every seed); a step whose methods share one seed is left out with a note; a missing folder is a clear error."""
     repo = Path(__file__).resolve().parents[2]
     script = repo / "bench" / "ablation_steps.py"
-    done = subprocess.run([sys.executable, str(script), str(repo / "bench" / "results" / "house"), "--since",
+    done = subprocess.run([sys.executable, str(script), str(repo / "bench" / "results_before_paper_cadence" / "house"), "--since",
                            "2026-12-18T09:00"], capture_output=True, text=True, cwd=repo, check=True)
     assert "| V1 | 5 | 23.62 ± 1.28 | 0.757 ± 0.088 |" in done.stdout
     assert "| V6 - V5 | the improved K-means | 5 | +0.00 ± 0.00 | +0.000 ± 0.000 |" in done.stdout
@@ -533,9 +533,9 @@ def test_ablation_steps_prints_table_one_and_pairs_each_step_on_shared_seeds(tmp
     scene = tmp_path / "house"
     for method in ("V1", "V2"):
         (scene / method).mkdir(parents=True)
-    for cell in sorted((repo / "bench" / "results" / "house" / "V1").glob("*-s[01]-*.csv")):
+    for cell in sorted((repo / "bench" / "results_before_paper_cadence" / "house" / "V1").glob("*-s[01]-*.csv")):
         shutil.copy(cell, scene / "V1")
-    for cell in sorted((repo / "bench" / "results" / "house" / "V2").glob("*-s0-*.csv")):
+    for cell in sorted((repo / "bench" / "results_before_paper_cadence" / "house" / "V2").glob("*-s0-*.csv")):
         shutil.copy(cell, scene / "V2")
     partial = subprocess.run([sys.executable, str(script), str(scene)], capture_output=True, text=True, cwd=repo, check=True)
     assert "left out: V2 - V1: 1 shared seed(s); a paired interval needs two" in partial.stdout
