@@ -196,6 +196,12 @@ def test_oracle_ceilings_are_kept_in_the_cache_and_the_results_folder_and_divide
     cadence = {**quick, "capture.views_per_iteration": oracle.ORACLE_VIEWS_PER_ITERATION + 10}
     assert oracle.oracle_key(scene, build_config("smoke", overrides={"scene": "tiny", **cadence})) != oracle.oracle_key(scene, config)
     assert len(oracle_layouts(runs + sweep_runs(["tiny"], ["V1"], [0], "smoke", overrides=cadence))) == 2
+    # the runs' pruning cadence is not: a ceiling is captured pruning once per update, so both cadences share it
+    once = build_config("smoke", overrides={"scene": "tiny", **quick, "prune.cadence": "iteration"})
+    assert config.prune.cadence == "frames" and oracle.oracle_key(scene, once) == oracle.oracle_key(scene, config)
+    assert oracle.oracle_key(scene, once, "image") == oracle.oracle_key(scene, config, "image")
+    once_runs = sweep_runs(["tiny"], ["V1"], [0], "smoke", overrides={**quick, "prune.cadence": "iteration"})
+    assert len(oracle_layouts(runs + once_runs)) == 1
     # the refinement (the ceiling's PSNR is the refined map's) and the runs' budget, which scales it, are in the key
     for changed in ({"refine.steps": 7}, {"capture.view_budget": 13}):
         other = build_config("smoke", overrides={"scene": "tiny", **quick, **changed})

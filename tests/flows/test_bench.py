@@ -356,6 +356,7 @@ def test_oracle_ceilings_run_on_the_workers_beside_the_runs_and_are_kept_with_th
     assert manifest["config"]["gaussians"]["enabled"] is False  # the geometry capture trains no 3DGS map
     manifest = json.loads(next((tmp_path / "runs" / "oracle").glob("oracle-image-tiny-*/manifest.json")).read_text())
     assert manifest["config"]["refine"]["steps"] == image_refine_steps(config, image["views"])
+    assert manifest["config"]["prune"]["cadence"] == "iteration" != config.prune.cadence  # one pass per 50-view update
     per_run = pd.read_csv(report["runs_csv"])
     assert 0 < per_run.loc[0, "recall_observable_of_ceiling"] <= 1.05  # a 24-view run against a capture of every station
     assert per_run.loc[0, "psnr_db_of_ceiling"] > 0
