@@ -15,7 +15,6 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-
 from scipy.spatial import cKDTree
 
 from scanfleet.inspect import load_run
@@ -27,20 +26,21 @@ def revisit_counts(run, radius: float) -> list[int]:
 
     The visits are rebuilt with the planner's own `record_poi_visits`, so runs made without the limit (which store
     no `poi_visits`) are counted alike."""
-    visits = None
+    visits, before = None, poi_visit_positions(None)
     counts: list[int] = []
     for it in run.iterations():
         artifacts = run.artifacts(it)
         if "pois" not in artifacts or "tours" not in artifacts:
             continue
         tours = run.table("tours", it)
-        before = poi_visit_positions(visits)
         visits = record_poi_visits(visits, run.table("pois", it), tours.filter(tours["reached"])["task_id"].to_numpy(), it)
-        new = poi_visit_positions(visits)[len(before):]
+        positions = poi_visit_positions(visits)
+        new = positions[len(before):]
         if len(before) and len(new):
             counts += cKDTree(before).query_ball_point(new, radius, return_length=True).tolist()
         else:
             counts += [0] * len(new)
+        before = positions
     return counts
 
 

@@ -11,7 +11,7 @@ import difflib
 import math
 from typing import Any
 
-from scanfleet.config import PRESETS, RunConfig, apply_overrides, config_from_dict, load_config_file
+from scanfleet.config import DIGEST_NEUTRAL_DEFAULTS, PRESETS, RunConfig, apply_overrides, config_from_dict, load_config_file
 from scanfleet.errors import ConfigError
 from scanfleet.variants import VARIANTS, variant_overrides
 
@@ -54,16 +54,18 @@ def stored_config(data: dict[str, Any]) -> RunConfig:
     A run stored before the variants became config fields lacks NEW_VARIANT_FIELDS, and its recon_tasks.source was
     read by nothing (the variant's name chose the reconstruction tasks): those are taken from the variant the run
     names, so that resuming or re-running it plans as it did. A run stored with tsdf.weight_threshold t (meshed where
-    weight > t) reads back as tsdf.min_weight floor(t) + 1, the same voxels. A run stored before prune.cadence existed
-    pruned once per iteration, and reads back with 'iteration' (the default is now the paper's 'frames').
+    weight > t) reads back as tsdf.min_weight floor(t) + 1, the same voxels. A field of DIGEST_NEUTRAL_DEFAULTS that
+    a stored run lacks reads back as the value listed there, the one runs made before the field existed ran (so a
+    run stored before prune.cadence existed prunes once per iteration, though the default is now 'frames').
     """
     data = {section: dict(value) if isinstance(value, dict) else value for section, value in data.items()}
     tsdf = data.get("tsdf")
     if isinstance(tsdf, dict) and "weight_threshold" in tsdf:  # Open3D's strict weight > t, in whole frames
         tsdf["min_weight"] = int(math.floor(float(tsdf.pop("weight_threshold")))) + 1
-    prune = data.get("prune")
-    if isinstance(prune, dict) and "cadence" not in prune:
-        prune["cadence"] = "iteration"
+    for dotted, value in DIGEST_NEUTRAL_DEFAULTS.items():
+        section, field = dotted.split(".")
+        if isinstance(data.get(section), dict):
+            data[section].setdefault(field, value)
     name = str(data.get("variant", "V6"))
     old = any(isinstance(data.get(key.split(".")[0]), dict) and key.split(".")[1] not in data[key.split(".")[0]]
               for key in NEW_VARIANT_FIELDS)
